@@ -1,0 +1,1 @@
+"""Networked policy gradient play in TorchRL."""
