@@ -1,3 +1,5 @@
+from netpg_torchrl.envs.newsvendor import NewsvendorEnv
 from netpg_torchrl.envs.newsvendor_math import newsvendor_reward, newsvendor_step
+from netpg_torchrl.envs.pettingzoo_newsvendor import NewsvendorParallelEnv
 
-__all__ = ["newsvendor_step", "newsvendor_reward"]
+__all__ = ["newsvendor_step", "newsvendor_reward", "NewsvendorEnv", "NewsvendorParallelEnv"]

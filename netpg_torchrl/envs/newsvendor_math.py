@@ -80,4 +80,6 @@ def newsvendor_reward(
     """The common reward ``-c_o/N |m D - D| - c_s/N sum_n s_{n,t}``."""
     n_agents = next_inventory.shape[-1]
     mismatch = (n_match * demand - demand).abs()
-    return -(opportunity_cost / n_agents) * mismatch - (inventory_cost / n_agents) * next_inventory.sum(-1)
+    return -(opportunity_cost / n_agents) * mismatch - (
+        inventory_cost / n_agents
+    ) * next_inventory.sum(-1)

@@ -1,0 +1,454 @@
+"""Batched TorchRL env of the multi-agent newsvendor game (seed paper, Section V).
+
+The equations live in :mod:`netpg_torchrl.envs.newsvendor_math`; this module adds
+specs, keys, validation, resets and batching around
+:func:`~netpg_torchrl.envs.newsvendor_math.newsvendor_step`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from netpg_torchrl.envs.newsvendor_math import newsvendor_step
+
+__all__ = ["NewsvendorEnv", "validate_newsvendor_params"]
+
+_ACTION_KEY = ("agents", "action")
+_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def validate_newsvendor_params(
+    *,
+    n_agents,
+    demand,
+    opportunity_cost,
+    inventory_cost,
+    initial_inventory,
+    max_steps,
+) -> None:
+    """Raise a ``ValueError`` naming the first bad game parameter.
+
+    Shared by :class:`NewsvendorEnv` and the PettingZoo env so that both reject
+    the same inputs with the same messages.
+    """
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral):
+        raise ValueError(
+            f"n_agents must be an integer >= 2, got {n_agents!r} of type "
+            f"{type(n_agents).__name__}; pass e.g. n_agents=5."
+        )
+    if n_agents < 2:
+        raise ValueError(
+            f"n_agents must be >= 2 (the game needs at least two suppliers), got "
+            f"n_agents={n_agents}; pass e.g. n_agents=5."
+        )
+    for name, value, positive in (
+        ("demand", demand, True),
+        ("opportunity_cost", opportunity_cost, False),
+        ("inventory_cost", inventory_cost, False),
+        ("initial_inventory", initial_inventory, False),
+    ):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"{name} must be a real number, got {value!r}.")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {name}={value}.")
+        if positive and value <= 0:
+            raise ValueError(
+                f"{name} must be > 0, got {name}={value}; pass a positive value such as {name}=1.0."
+            )
+        if not positive and value < 0:
+            raise ValueError(
+                f"{name} must be >= 0, got {name}={value}; pass a non-negative value "
+                f"(0 switches this term off)."
+            )
+    if max_steps is not None:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral):
+            raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}.")
+        if max_steps < 1:
+            raise ValueError(
+                f"max_steps must be >= 1, got max_steps={max_steps}; pass a positive "
+                f"episode length or max_steps=None for no truncation."
+            )
+
+
+class NewsvendorEnv(EnvBase):
+    """Multi-agent newsvendor game as a batched, stateless TorchRL env.
+
+    ``N`` suppliers serve a market with demand ``D`` that opens once per time slot.
+    At step ``t`` the market is in phase ``t mod N``; each agent picks the slot
+    ``a_i in {0, ..., N-1}`` (modulo ``N``) at which it supplies. With
+    ``m_t = sum_n 1[a_{n,t} = t mod N]`` matching agents, the inventories update by
+    eq. ``eq_inv_dy``
+
+    ``s_{i,t} = max(1[a_{i,t}=t mod N] D, s_{i,t-1}) - 1[a_{i,t}=t mod N] D / m_t``
+
+    (a matching agent restocks to at least ``D`` and sells its share ``D/m_t``) and
+    every agent receives the same reward
+
+    ``r_t = -c_o/N |m_t D - D| - c_s/N sum_n s_{n,t}``.
+
+    The inventory cost uses the **post-update** inventory ``s_{n,t}``: the reward
+    equation and ``eq_inv_dy`` carry the same time index ``t`` and ``s_{i,t}`` is
+    defined by ``eq_inv_dy`` as a function of ``a_{i,t}``, so the cost of carrying
+    stock is charged on what is left after this step's sales. It is still a
+    function ``r(s, a)`` of the pre-step state and the joint action, as the Markov
+    game of Section II needs.
+
+    All agents receive the identical reward, so this is a Markov potential game
+    whose potential is the common reward itself. The Markov state is
+    ``(s_{t-1}, t mod N)``: the joint inventory and the phase. The dynamics are
+    deterministic; the only randomness is :meth:`rand_action`, which draws from
+    the env's own :attr:`rng` (a ``torch.Generator`` made in :meth:`_set_seed`).
+
+    The env is *stateless* (like :class:`~torchrl.envs.PendulumEnv`): the state
+    travels in the tensordict (``"inventory"``, ``"phase"``, ``"step_count"``, also
+    declared in ``state_spec``) and ``_step`` reads it from there.
+
+    Key layout, with ``B`` the batch size and ``N = n_agents``:
+
+    =============================  ================  =====  ==============================================
+    key                            shape             dtype  meaning
+    =============================  ================  =====  ==============================================
+    ``("agents", "observation")``  ``[*B, N, 1+N]``  float  ``[s_i, one_hot(t mod N)]`` per agent
+    ``("agents", "inventory")``    ``[*B, N, 1]``    float  own inventory ``s_i``
+    ``"inventory"``                ``[*B, N]``       float  joint inventory ``s`` (Markov state)
+    ``"phase"``                    ``[*B]``          int64  ``t mod N`` (Markov state), ``Categorical(N)``
+    ``"step_count"``               ``[*B, 1]``       int64  steps since the last reset
+    ``("agents", "action")``       ``[*B, N]``       int64  slot ``a_i``, ``Categorical(N)`` (not one-hot)
+    ``("agents", "reward")``       ``[*B, N, 1]``    float  common reward, identical for all agents
+    ``"done"``                     ``[*B, 1]``       bool   ``terminated | truncated``
+    ``"terminated"``               ``[*B, 1]``       bool   always ``False`` (the game never ends)
+    ``"truncated"``                ``[*B, 1]``       bool   ``step_count >= max_steps`` (if given)
+    ``"_reset"``                   ``[*B, 1]``       bool   partial-reset mask (input of ``reset``)
+    =============================  ================  =====  ==============================================
+
+    Resets: ``reset()`` starts every copy at ``inventory = initial_inventory`` for
+    all agents, phase ``0`` and ``step_count = 0``. ``reset(td, set_state=True)``
+    with ``td["inventory"]`` ``[*B, N]`` and ``td["phase"]`` ``[*B]`` starts from that
+    state (``step_count = 0``); without ``set_state=True`` a state in ``td`` is
+    honoured with a ``FutureWarning`` in torchrl 0.14 and ignored from 0.15. A
+    ``"_reset"`` mask resets only the masked copies; the others keep their state.
+    Collectors' auto-resets do this with ``set_state=False`` (torchrl strips the
+    state and merges the kept copies back); by hand, call
+    ``env.reset(td, set_state=False)`` with ``td`` holding the mask and the
+    current state.
+
+    Args:
+        n_agents: number of agents ``N >= 2``.
+        demand: market demand ``D > 0``.
+        opportunity_cost: ``c_o >= 0``.
+        inventory_cost: ``c_s >= 0``.
+        initial_inventory: every agent's inventory after a plain reset, ``>= 0``.
+        max_steps: episode length for truncation, or ``None`` (never truncates).
+        batch_size: batch of independent copies ``[*B]``.
+        device: torch device.
+        seed: seed of :attr:`rng`; ``None`` seeds it non-deterministically.
+        dtype: float dtype of inventories, observations and rewards.
+    """
+
+    _supports_set_state = True
+    state_keys = ("inventory", "phase")
+    rng: torch.Generator | None = None
+
+    def __init__(
+        self,
+        *,
+        n_agents: int = 5,
+        demand: float = 1.0,
+        opportunity_cost: float = 0.3,
+        inventory_cost: float = 0.1,
+        initial_inventory: float = 1.0,
+        max_steps: int | None = None,
+        batch_size: Sequence[int] | torch.Size | int = (),
+        device: torch.device | str = "cpu",
+        seed: int | None = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> None:
+        validate_newsvendor_params(
+            n_agents=n_agents,
+            demand=demand,
+            opportunity_cost=opportunity_cost,
+            inventory_cost=inventory_cost,
+            initial_inventory=initial_inventory,
+            max_steps=max_steps,
+        )
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ValueError(f"dtype must be a floating torch.dtype, got dtype={dtype!r}.")
+        if isinstance(batch_size, numbers.Integral):
+            batch_size = (int(batch_size),)
+        batch_size = torch.Size(batch_size)
+        super().__init__(device=device, batch_size=batch_size)
+        self.n_agents = int(n_agents)
+        self.demand = float(demand)
+        self.opportunity_cost = float(opportunity_cost)
+        self.inventory_cost = float(inventory_cost)
+        self.initial_inventory = float(initial_inventory)
+        self.max_steps = None if max_steps is None else int(max_steps)
+        self.dtype = dtype
+        self._make_spec()
+        self.set_seed(seed)
+
+    # ------------------------------------------------------------------ specs
+    def _make_spec(self) -> None:
+        B, N, dev, dt = self.batch_size, self.n_agents, self.device, self.dtype
+        self.observation_spec = Composite(
+            agents=Composite(
+                observation=Unbounded(shape=(*B, N, 1 + N), dtype=dt, device=dev),
+                inventory=Unbounded(shape=(*B, N, 1), dtype=dt, device=dev),
+                shape=(*B, N),
+                device=dev,
+            ),
+            inventory=Unbounded(shape=(*B, N), dtype=dt, device=dev),
+            phase=Categorical(n=N, shape=B, dtype=torch.int64, device=dev),
+            step_count=Unbounded(shape=(*B, 1), dtype=torch.int64, device=dev),
+            shape=B,
+            device=dev,
+        )
+        # Stateless env: the previous output is the next input. Declaring the state
+        # in state_spec makes batched/parallel wrappers forward it to _step.
+        self.state_spec = Composite(
+            inventory=Unbounded(shape=(*B, N), dtype=dt, device=dev),
+            phase=Categorical(n=N, shape=B, dtype=torch.int64, device=dev),
+            step_count=Unbounded(shape=(*B, 1), dtype=torch.int64, device=dev),
+            shape=B,
+            device=dev,
+        )
+        self.action_spec = Composite(
+            agents=Composite(
+                action=Categorical(n=N, shape=(*B, N), dtype=torch.int64, device=dev),
+                shape=(*B, N),
+                device=dev,
+            ),
+            shape=B,
+            device=dev,
+        )
+        self.reward_spec = Composite(
+            agents=Composite(
+                reward=Unbounded(shape=(*B, N, 1), dtype=dt, device=dev),
+                shape=(*B, N),
+                device=dev,
+            ),
+            shape=B,
+            device=dev,
+        )
+        self.done_spec = Composite(
+            done=Categorical(n=2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            terminated=Categorical(n=2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            truncated=Categorical(n=2, shape=(*B, 1), dtype=torch.bool, device=dev),
+            shape=B,
+            device=dev,
+        )
+
+    # ------------------------------------------------------------------- seed
+    def _set_seed(self, seed: int | None) -> None:
+        rng = torch.Generator(device=self.device)
+        if seed is None:
+            rng.seed()
+        else:
+            rng.manual_seed(int(seed))
+        self.rng = rng
+
+    def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
+        """Uniform random joint action drawn from :attr:`rng` (not the global RNG).
+
+        ``env.rollout(policy=None)`` uses this, so ``env.set_seed(s)`` alone makes
+        random rollouts reproducible.
+        """
+        action = torch.randint(
+            0,
+            self.n_agents,
+            (*self.batch_size, self.n_agents),
+            generator=self.rng,
+            device=self.device,
+        )
+        out = self.full_action_spec.zero()
+        out.set(_ACTION_KEY, action)
+        if tensordict is None:
+            return out
+        return tensordict.update(out)
+
+    # ---------------------------------------------------------------- helpers
+    def _observe(
+        self, inventory: torch.Tensor, phase: torch.Tensor, step_count: torch.Tensor
+    ) -> TensorDict:
+        """Observation entries (root and group) from the state."""
+        B, N = self.batch_size, self.n_agents
+        own = inventory.unsqueeze(-1)  # [*B, N, 1]
+        onehot = torch.nn.functional.one_hot(phase, N).to(self.dtype)  # [*B, N]
+        onehot = onehot.unsqueeze(-2).expand(*B, N, N)
+        observation = torch.cat([own, onehot], dim=-1)
+        return TensorDict(
+            {
+                "agents": TensorDict(
+                    {"observation": observation, "inventory": own},
+                    batch_size=(*B, N),
+                    device=self.device,
+                ),
+                "inventory": inventory,
+                "phase": phase,
+                "step_count": step_count,
+            },
+            batch_size=B,
+            device=self.device,
+        )
+
+    def _initial_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        B, N = self.batch_size, self.n_agents
+        inventory = torch.full(
+            (*B, N), self.initial_inventory, dtype=self.dtype, device=self.device
+        )
+        phase = torch.zeros(B, dtype=torch.int64, device=self.device)
+        return inventory, phase
+
+    def _read_state(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validated ``(inventory, phase)`` from a reset-to-state tensordict."""
+        B, N = self.batch_size, self.n_agents
+        missing = [k for k in self.state_keys if k not in tensordict.keys()]
+        if missing:
+            raise ValueError(
+                f"reset(..., set_state=True) needs the state keys {list(self.state_keys)} "
+                f"in the tensordict, missing {missing}: pass 'inventory' of shape "
+                f"{[*B, N]} and 'phase' of shape {list(B)}, or call reset() without "
+                f"set_state=True to start from the initial state."
+            )
+        inventory = torch.as_tensor(tensordict.get("inventory"), device=self.device)
+        phase = torch.as_tensor(tensordict.get("phase"), device=self.device)
+        if inventory.shape != torch.Size((*B, N)):
+            raise ValueError(
+                f"state key 'inventory' must have shape {[*B, N]} (batch_size + "
+                f"[n_agents]), got {list(inventory.shape)}."
+            )
+        if phase.shape != B:
+            raise ValueError(
+                f"state key 'phase' must have shape {list(B)} (the batch_size, no "
+                f"trailing singleton), got {list(phase.shape)}."
+            )
+        if not inventory.is_floating_point() and inventory.dtype not in _INT_DTYPES:
+            raise ValueError(
+                f"state key 'inventory' must be a real tensor, got dtype {inventory.dtype}."
+            )
+        if phase.is_floating_point() or phase.dtype not in _INT_DTYPES:
+            raise ValueError(
+                f"state key 'phase' must be an integer tensor, got dtype {phase.dtype}."
+            )
+        inventory = inventory.to(self.dtype)
+        if not torch.isfinite(inventory).all():
+            raise ValueError("state key 'inventory' must be finite, got NaN or inf entries.")
+        if (inventory < 0).any():
+            raise ValueError(
+                f"state key 'inventory' must be >= 0, got a minimum of {inventory.min().item()}."
+            )
+        if ((phase < 0) | (phase >= N)).any():
+            raise ValueError(
+                f"state key 'phase' must be in {{0, ..., {N - 1}}} (t mod n_agents), got "
+                f"values in [{phase.min().item()}, {phase.max().item()}]."
+            )
+        return inventory, phase.to(torch.int64)
+
+    # ------------------------------------------------------------------ reset
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        set_state = bool(kwargs.get("set_state", False))
+        B = self.batch_size
+        if set_state:
+            if tensordict is None:
+                raise ValueError(
+                    "reset(set_state=True) needs a tensordict carrying 'inventory' and "
+                    "'phase'; pass one, or call reset() without set_state=True."
+                )
+            inventory, phase = self._read_state(tensordict)
+        else:
+            inventory, phase = self._initial_state()
+        step_count = torch.zeros((*B, 1), dtype=torch.int64, device=self.device)
+
+        reset_mask = None if tensordict is None else tensordict.get("_reset", None)
+        if reset_mask is not None and not bool(reset_mask.all()):
+            # Partial reset: copies outside the mask keep the state they carry.
+            # (When only "_reset" is passed, as in collectors' auto-resets, the
+            # state is absent here and EnvBase.reset merges the kept entries back
+            # from the input tensordict.)
+            mask = reset_mask.reshape(B)
+            if "inventory" in tensordict.keys():
+                old_inv = tensordict.get("inventory").to(self.dtype)
+                inventory = torch.where(mask.unsqueeze(-1), inventory, old_inv)
+            if "phase" in tensordict.keys():
+                phase = torch.where(mask, phase, tensordict.get("phase").to(torch.int64))
+            if "step_count" in tensordict.keys():
+                old_count = tensordict.get("step_count").to(torch.int64)
+                step_count = torch.where(mask.unsqueeze(-1), step_count, old_count)
+
+        out = self._observe(inventory, phase, step_count)
+        false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
+        out.set("done", false.clone())
+        out.set("terminated", false.clone())
+        out.set("truncated", false.clone())
+        return out
+
+    # ------------------------------------------------------------------- step
+    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
+        B, N = self.batch_size, self.n_agents
+        expected = torch.Size((*B, N))
+        if action.shape != expected:
+            hint = (
+                " (looks one-hot: this env takes categorical actions, use argmax(-1))"
+                if action.shape == torch.Size((*B, N, N))
+                else ""
+            )
+            raise ValueError(
+                f"{_ACTION_KEY} must have shape {list(expected)} (batch_size + "
+                f"[n_agents]), got {list(action.shape)}{hint}."
+            )
+        if action.is_floating_point() or action.dtype not in _INT_DTYPES:
+            raise ValueError(
+                f"{_ACTION_KEY} must be an integer tensor (int64 slot indices) of shape "
+                f"{list(expected)}, got dtype {action.dtype}."
+            )
+        if ((action < 0) | (action >= N)).any():
+            raise ValueError(
+                f"{_ACTION_KEY} entries must be in {{0, ..., {N - 1}}}, got values in "
+                f"[{action.min().item()}, {action.max().item()}]."
+            )
+        return action.to(torch.int64)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        B, N = self.batch_size, self.n_agents
+        action = tensordict.get(_ACTION_KEY, None)
+        if action is None:
+            raise ValueError(
+                f"step() needs the action {_ACTION_KEY} of shape {[*B, N]} in the tensordict."
+            )
+        action = self._check_action(action)
+        missing = [k for k in (*self.state_keys, "step_count") if k not in tensordict.keys()]
+        if missing:
+            raise ValueError(
+                f"step() needs the state {missing} in the tensordict (this env is "
+                f"stateless): step from the output of reset() or of a previous step."
+            )
+        inventory = tensordict.get("inventory")
+        phase = tensordict.get("phase")
+        step_count = tensordict.get("step_count") + 1
+
+        reward, next_inventory, next_phase = newsvendor_step(
+            inventory,
+            phase,
+            action,
+            demand=self.demand,
+            opportunity_cost=self.opportunity_cost,
+            inventory_cost=self.inventory_cost,
+        )
+        out = self._observe(next_inventory, next_phase, step_count)
+        out.set(("agents", "reward"), reward[..., None, None].expand(*B, N, 1).clone())
+        terminated = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
+        if self.max_steps is None:
+            truncated = torch.zeros_like(terminated)
+        else:
+            truncated = step_count >= self.max_steps
+        out.set("terminated", terminated)
+        out.set("truncated", truncated)
+        out.set("done", terminated | truncated)
+        return out

@@ -1,0 +1,118 @@
+"""Coupled softmax policies conditioned on belief tensors (eq. ``eq_policy``).
+
+For holder ``h`` (using its copies ``hat(theta)^h``) the logits of agent ``n`` are
+
+    z^h_n(k) = x^h_n(k) - mellowmax_{j != n} x^h_j(k),     x^h_j = f_{hat(theta)^h_j}(obs_j)
+
+with the paper's ``1/(N-1)`` normalisation inside the mellowmax. Agent ``i`` *acts*
+with its own view, ``z^i_i``; in the gradient of eq. ``eq_def_sg`` holder ``i``
+scores every agent's action with its own view ``z^i_n``. The independent variant
+drops the mellowmax term, so ``z_i = x_i`` depends on ``theta_i`` only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictParams
+from torch import nn
+
+from netpg_torchrl.modules.beliefs import _check_square, grad_to_diagonal, true_parameters
+from netpg_torchrl.modules.mellowmax import mellowmax_others
+
+__all__ = ["CoupledCategoricalHead", "sample_categorical"]
+
+
+def _diag_agents(x: torch.Tensor) -> torch.Tensor:
+    """``[..., N_h, N_o, K] -> [..., N, K]``: the entries with holder == owner."""
+    return torch.diagonal(x, dim1=-3, dim2=-2).movedim(-1, -2)
+
+
+class CoupledCategoricalHead(nn.Module):
+    """Logits of every agent's softmax policy from a TensorDict of parameter copies.
+
+    Args:
+        copies: parameter copies with batch dims ``[*R, N, N]`` (see
+            :mod:`netpg_torchrl.modules.beliefs`). Wrapped in a ``TensorDictParams`` so
+            optimisers see its leaves.
+        features: the feature map ``f`` (:class:`InventoryLinearFeatures` for the
+            paper, :class:`MLPFeatures` for any network).
+        coupled: ``False`` gives the paper's independent policies.
+    """
+
+    def __init__(self, copies: TensorDictBase, *, features: nn.Module, coupled: bool = True):
+        super().__init__()
+        _check_square(copies)
+        if not isinstance(copies, TensorDictParams):
+            copies = TensorDictParams(copies)
+        self.copies = copies
+        self.features = features
+        self.coupled = bool(coupled)
+
+    @property
+    def n_agents(self) -> int:
+        return self.copies.batch_size[-1]
+
+    @property
+    def replication_shape(self) -> torch.Size:
+        return self.copies.batch_size[:-2]
+
+    def acting_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """``z^i_i``: agent ``i``'s logits under its own copies, ``[*R, *L, N, K]``."""
+        nr = len(self.replication_shape)
+        if not self.coupled:
+            return self.features(true_parameters(self.copies), obs, nr)
+        x = self.features(self.copies, obs, nr)  # [*R, *L, N_h, N_o, K]
+        own = _diag_agents(x)
+        eye = torch.eye(self.n_agents, dtype=torch.bool, device=x.device).unsqueeze(-1)
+        others = torch.logsumexp(x.masked_fill(eye, float("-inf")), dim=-2)
+        return own - (others - math.log(self.n_agents - 1))
+
+    def holder_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """``z^h_n`` for every holder ``h`` and agent ``n``: ``[*R, *L, N_h, N_n, K]``.
+
+        Gradients reach only the holders' own parameters (the diagonal of the
+        copies): beliefs are inputs of holder ``h``'s estimate, not its variables.
+        """
+        x = self.features(grad_to_diagonal(self.copies), obs, len(self.replication_shape))
+        return x - mellowmax_others(x, dim=-2) if self.coupled else x
+
+    def holder_log_prob_sum(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``sum_n log pi_n(a_n | s)`` as holder ``h`` computes it, ``[*R, *L, N_h]``.
+
+        For independent policies ``pi_n`` does not depend on ``theta_h`` for
+        ``n != h``, so only ``log pi_h(a_h)`` is computed: same gradient, ``N``
+        times less work.
+        """
+        if not self.coupled:
+            logits = self.features(true_parameters(self.copies), obs, len(self.replication_shape))
+            return _gather_log_prob(logits, action)
+        z = self.holder_logits(obs)  # [*R, *L, N_h, N_n, K]
+        a = action.unsqueeze(-2).expand(*z.shape[:-1])
+        return _gather_log_prob(z, a).sum(-1)
+
+
+def _gather_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    logp = torch.log_softmax(logits, dim=-1)
+    return logp.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+
+def sample_categorical(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """One draw per row by inverse CDF: a single uniform per sample from ``generator``."""
+    probs = torch.softmax(logits, dim=-1)
+    u = torch.rand(logits.shape[:-1], generator=generator, device=logits.device, dtype=logits.dtype)
+    idx = (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1)
+    return idx.clamp_max(logits.shape[-1] - 1)
+
+
+def _act_categorical(
+    head: CoupledCategoricalHead, obs: torch.Tensor, generator, deterministic: bool
+) -> dict[str, torch.Tensor]:
+    logits = head.acting_logits(obs)
+    action = logits.argmax(-1) if deterministic else sample_categorical(logits, generator)
+    return {"logits": logits, "action": action, "log_prob": _gather_log_prob(logits, action)}
+
+
+CoupledCategoricalHead.act = _act_categorical

@@ -1,0 +1,90 @@
+"""Per-agent feature maps ``f_theta(obs_j)`` evaluated on stacks of parameter copies.
+
+A feature map takes a TensorDict of parameters with batch dims ``[*R, *A]`` --
+``A = (N_holder, N_owner)`` for every holder's view of every owner, or ``A = (N,)``
+for each agent's own parameters -- and observations ``[*R, *L, N, d]`` (``L`` are
+extra lane dims, e.g. several rollouts per replication). It returns
+``[*R, *L, *A, K]``: the features of owner ``j`` use owner ``j``'s observation.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torch.func import functional_call
+
+__all__ = ["InventoryLinearFeatures", "MLPFeatures"]
+
+
+def _split_lanes(obs: torch.Tensor, rep_shape: torch.Size, name: str) -> tuple[int, ...]:
+    nr = len(rep_shape)
+    if obs.ndim < nr + 2 or obs.shape[:nr] != rep_shape:
+        raise ValueError(
+            f"observation {name} has shape {tuple(obs.shape)}; expected [*replications={tuple(rep_shape)}, "
+            "*lanes, n_agents, features]. Give the env a batch size that starts with the replication dims."
+        )
+    return tuple(obs.shape[nr:-2])
+
+
+class InventoryLinearFeatures(nn.Module):
+    """The paper's features (eq. ``eq_policy``): ``x_j(k) = theta_j(k,1) + theta_j(k,2) s_j``.
+
+    Parameters: leaf ``"theta"`` of shape ``[*R, *A, K, 2]``. Observation: the
+    agents' inventories ``[*R, *L, N, 1]`` (key ``("agents", "inventory")``).
+    """
+
+    def forward(self, params: TensorDictBase, obs: torch.Tensor, n_rep_dims: int) -> torch.Tensor:
+        theta = params.get("theta")
+        rep = theta.shape[:n_rep_dims]
+        lanes = _split_lanes(obs, rep, "('agents', 'inventory')")
+        agent_dims = params.batch_dims - n_rep_dims
+        theta = theta.reshape(*rep, *([1] * len(lanes)), *theta.shape[n_rep_dims:])
+        s = obs[..., 0]  # [*R, *L, N]
+        if agent_dims == 2:
+            s = s.unsqueeze(-2)  # aligned with the owner dim
+        return theta[..., 0] + theta[..., 1] * s.unsqueeze(-1)
+
+
+class MLPFeatures(nn.Module):
+    """Any ``nn.Module`` ``f(obs_j) -> [K]`` run on every parameter copy at once.
+
+    The module is a template: its own weights are never used (they live on the
+    ``meta`` device); :func:`torch.func.functional_call` swaps in each copy, and
+    :func:`torch.vmap` runs all copies in one call. Build the copies from the same
+    architecture with ``TensorDict.from_modules(*[make_net() for _ in range(N)])``.
+    """
+
+    def __init__(self, template: nn.Module):
+        super().__init__()
+        self.template = copy.deepcopy(template).to("meta")
+
+    def forward(self, params: TensorDictBase, obs: torch.Tensor, n_rep_dims: int) -> torch.Tensor:
+        rep = params.batch_size[:n_rep_dims]
+        lanes = _split_lanes(obs, rep, "('agents', 'observation')")
+        agent_dims = params.batch_dims - n_rep_dims
+        n = obs.shape[-2]
+        r = int(torch.Size(rep).numel())
+        flat = params.reshape(r, *params.batch_size[n_rep_dims:])
+        p = flat.flatten_keys(".").to_dict()
+        x = obs.reshape(r, *lanes, n, obs.shape[-1]).movedim(-2, 1)  # [r, N, *L, d]
+
+        def call(pp: dict, xx: torch.Tensor) -> torch.Tensor:
+            return functional_call(self.template, pp, (xx,))
+
+        f = torch.vmap(call, in_dims=(0, 0))  # owner j with obs_j
+        if agent_dims == 2:
+            f = torch.vmap(f, in_dims=(0, None))  # holder i, obs shared
+        out = torch.vmap(f, in_dims=(0, 0))(p, x)  # [r, *A, *L, K]
+        out = out.movedim(tuple(range(1, 1 + agent_dims)), tuple(range(-1 - agent_dims, -1)))
+        return out.reshape(*rep, *lanes, *params.batch_size[n_rep_dims:], out.shape[-1])
+
+
+def stack_module_params(modules: list[nn.Module]) -> TensorDict:
+    """``TensorDict.from_modules`` without the lazy-stack: batch ``[N]`` of plain tensors."""
+    return TensorDict.from_modules(*modules, as_module=False).data.clone()
+
+
+__all__ += ["stack_module_params"]

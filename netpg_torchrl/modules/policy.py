@@ -1,0 +1,91 @@
+"""The coupled policy as a TensorDict module, usable as a TorchRL collector's policy."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+__all__ = ["CoupledPolicy"]
+
+
+class CoupledPolicy(TensorDictModuleBase):
+    """Reads ``observation_key`` and writes each agent's action, sampled from its own view.
+
+    Every agent ``i`` acts with its own parameter copies ``hat(theta)^i`` (Algorithm
+    ``alg_DFP``, line 3). Layout (``*B = [*replications, *lanes]``):
+
+    ============================  ========================  =================================
+    key                           shape                     meaning
+    ============================  ========================  =================================
+    ``observation_key``           ``[*B, N, d]``            per-agent input of the head
+    ``("agents", "logits")``      ``[*B, N, K]``            categorical heads only
+    ``("agents", "loc")``         ``[*B, N, A]``            Gaussian heads only
+    ``("agents", "scale")``       ``[*B, N, A]``            Gaussian heads only
+    ``action_key``                ``[*B, N]`` / ``[*B,N,A]``  the sampled joint action
+    ``("agents", "action_log_prob")`` ``[*B, N]``           ``log pi_i(a_i | s)`` under view ``i``
+    ============================  ========================  =================================
+
+    Sampling uses only ``generator`` (one uniform / normal per agent and step);
+    under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it takes the mode.
+
+    Args:
+        head: a :class:`CoupledCategoricalHead` or :class:`CoupledGaussianHead`.
+        observation_key: the head's input (``("agents", "inventory")`` for the
+            paper's policy, ``("agents", "observation")`` for MLP heads).
+        generator: the policy's random stream.
+    """
+
+    def __init__(
+        self,
+        head: nn.Module,
+        *,
+        observation_key: NestedKey = ("agents", "observation"),
+        action_key: NestedKey = ("agents", "action"),
+        group: str = "agents",
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__()
+        self.head = head
+        self.observation_key = observation_key
+        self.action_key = action_key
+        self.group = group
+        self.generator = generator
+        self.log_prob_key = _sibling(action_key, "action_log_prob")
+        self._extra_keys = {name: (group, name) for name in ("logits", "loc", "scale")}
+        self.in_keys = [observation_key]
+        self.out_keys = [action_key, self.log_prob_key]
+
+    @property
+    def copies(self) -> TensorDictBase:
+        return self.head.copies
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:
+            raise KeyError(
+                f"CoupledPolicy needs the key {self.observation_key!r} in its input; the tensordict has "
+                f"{sorted(map(str, tensordict.keys(True, True)))}. Set observation_key= to the env's key."
+            )
+        deterministic = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
+        out = self.head.act(obs, self.generator, deterministic)
+        tensordict.set(self.action_key, out.pop("action"))
+        tensordict.set(self.log_prob_key, out.pop("log_prob"))
+        for name, value in out.items():
+            tensordict.set(self._extra_keys[name], value)
+        return tensordict
+
+    def holder_log_prob_sum(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``sum_n log pi_n(a_n | s)`` under each holder's copies: ``[*B, N_holder]``."""
+        return self.head.holder_log_prob_sum(
+            tensordict.get(self.observation_key), tensordict.get(self.action_key)
+        )
+
+
+def _sibling(key: NestedKey, name: str) -> NestedKey:
+    if isinstance(key, str):
+        return name
+    return (*key[:-1], name)

@@ -1,0 +1,168 @@
+"""The NetPG loss: eq. ``eq_def_sg`` as a TorchRL :class:`~torchrl.objectives.LossModule`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from netpg_torchrl.collectors.horizons import check_gamma
+from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
+
+__all__ = ["NetPGLoss", "estimate_return"]
+
+
+def estimate_return(
+    estimator: str,
+    *,
+    q_value: torch.Tensor,
+    value: torch.Tensor | None = None,
+    reward_t1: torch.Tensor | None = None,
+    next_value: torch.Tensor | None = None,
+    gamma: float,
+) -> torch.Tensor:
+    """``hat R_i`` of eq. ``eq_def_sg`` from the collector's estimates (appendix ``sec_sgd_R``).
+
+    * ``"q"``: ``hat Q_i(s_T1, a_T1)`` (eq. ``eq_r_info``);
+    * ``"advantage"``: ``hat Q_i(s_T1, a_T1) - hat V_i(s_T1)`` (eq. ``eq_r_info_1``);
+    * ``"td"``: ``r_i(s_T1, a_T1) + gamma hat V_i(s_{T1+1}) - hat V_i(s_T1)`` (eq. ``eq_r_end_2``).
+    """
+    if estimator == "q":
+        return q_value
+    if estimator == "advantage":
+        _need(value, "value", estimator)
+        return q_value - value
+    if estimator == "td":
+        _need(value, "value", estimator)
+        _need(reward_t1, "reward_T1", estimator)
+        _need(next_value, "next_value", estimator)
+        return reward_t1 + gamma * next_value - value
+    raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
+
+
+def _need(x, name, estimator):
+    if x is None:
+        raise KeyError(
+            f"the {estimator!r} estimator needs ('agents', {name!r}); collect with "
+            f"TwoHorizonCollector(estimator={estimator!r})."
+        )
+
+
+class NetPGLoss(LossModule):
+    """Networked policy gradient surrogate (eq. ``eq_def_sg``), one term per holder.
+
+    For every replication and holder ``i``, the surrogate is
+
+        L_i = - c * stopgrad(hat R_i) * sum_n log pi_n(a_{n,T1} | s_T1; hat(theta)^i)
+
+    where ``pi_n`` is evaluated with holder ``i``'s copies and gradients reach only
+    ``theta_i`` (the diagonal of the copies), so ``-dL_i/dtheta_i`` is
+    ``hat(nabla)_i u_i``. ``loss_netpg`` is the *sum* over replications and holders:
+    replications are independent runs and the copies of replication ``r`` only
+    enter term ``r``, so one backward pass yields every run's own gradient (a mean
+    would scale each run's step by ``1/R``).
+
+    ``c = 1/(1 - gamma)`` by default (``unbiased_scale=True``). The paper's
+    eq. ``eq_def_sg`` omits it, but its Lemma ``lem_unb`` shows
+    ``E[hat R sum_n grad log pi] = (1 - gamma) grad u`` because ``s_T1`` is drawn from
+    the normalised discounted occupancy; multiplying by ``1/(1-gamma)`` is the
+    reading under which ``hat(nabla)_i u_i`` is an unbiased estimate of
+    ``nabla_i u_i`` (eq. ``eq_gradient``). Set ``unbiased_scale=False`` for the
+    literal eq. ``eq_def_sg`` (equivalent to step sizes ``(1-gamma) alpha_t``).
+
+    Args:
+        policy: a :class:`~netpg_torchrl.modules.CoupledPolicy`.
+        estimator: ``"q"``, ``"advantage"`` or ``"td"``.
+        gamma: discount factor in ``(0, 1)``.
+
+    Input keys (``_AcceptedKeys``; see :class:`~netpg_torchrl.collectors.TwoHorizonCollector`)
+    and output entries: ``loss_netpg`` (scalar) and detached diagnostics
+    ``reward_estimate`` ``[*R]`` (mean over agents of ``hat Q``), ``return_estimate``
+    ``[*R]`` (mean ``hat R``) and ``score_norm`` ``[*R]``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by :class:`NetPGLoss`.
+
+        Attributes:
+            action: the joint action at ``T1``, ``[*R, N]``.
+            q_value: ``hat Q_i(s_T1, a_T1)``, ``[*R, N, 1]``.
+            value: ``hat V_i(s_T1)`` (advantage, TD).
+            reward_T1: ``r_i(s_T1, a_T1)`` (TD).
+            next_value: ``hat V_i(s_{T1+1})`` (TD).
+            valid: False where no state was reached at ``T1``.
+        """
+
+        action: NestedKey = ("agents", "action")
+        q_value: NestedKey = ("agents", "q_value")
+        value: NestedKey = ("agents", "value")
+        reward_T1: NestedKey = ("agents", "reward_T1")
+        next_value: NestedKey = ("agents", "next_value")
+        valid: NestedKey = "valid"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(
+        self,
+        policy: torch.nn.Module,
+        *,
+        estimator: Estimator = "advantage",
+        gamma: float,
+        unbiased_scale: bool = True,
+    ):
+        if estimator not in ESTIMATORS:
+            raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
+        super().__init__()
+        self.policy = policy
+        self.estimator = estimator
+        self.gamma = check_gamma(gamma)
+        self.scale = 1.0 / (1.0 - self.gamma) if unbiased_scale else 1.0
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        if getattr(self.policy, "action_key", keys.action) != keys.action:
+            tensordict = tensordict.clone(False)
+            tensordict.set(self.policy.action_key, tensordict.get(keys.action))
+        r_hat = estimate_return(
+            self.estimator,
+            q_value=_get(tensordict, keys.q_value),
+            value=tensordict.get(keys.value, None),
+            reward_t1=tensordict.get(keys.reward_T1, None),
+            next_value=tensordict.get(keys.next_value, None),
+            gamma=self.gamma,
+        ).detach()
+        r_hat = r_hat.squeeze(-1) if r_hat.ndim > 1 and r_hat.shape[-1] == 1 else r_hat
+        score = self.policy.holder_log_prob_sum(tensordict)  # [*R, N_h]
+        valid = tensordict.get(keys.valid, None)
+        weight = self.scale * r_hat
+        if valid is not None:
+            weight = weight * valid.unsqueeze(-1).to(weight.dtype)
+        loss = -(weight * score).sum()
+        q = _get(tensordict, keys.q_value).detach()
+        q = q.squeeze(-1) if q.ndim > 1 and q.shape[-1] == 1 else q
+        return TensorDict(
+            {
+                "loss_netpg": loss,
+                "reward_estimate": q.mean(-1),
+                "return_estimate": r_hat.mean(-1),
+            },
+            batch_size=[],
+        )
+
+
+def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"NetPGLoss needs {key!r} in its input; got {sorted(map(str, td.keys(True, True)))}. "
+            "Feed it the output of TwoHorizonCollector, or remap with loss.set_keys(...)."
+        )
+    return value
