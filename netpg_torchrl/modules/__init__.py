@@ -1,0 +1,31 @@
+"""Coupled policy heads conditioned on belief tensors (eq. ``eq_policy``) and parameter copies."""
+
+from netpg_torchrl.modules.beliefs import (
+    BeliefInit,
+    diagonal_mask,
+    grad_to_diagonal,
+    make_belief_copies,
+    paper_parameters,
+    true_parameters,
+)
+from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead, sample_categorical
+from netpg_torchrl.modules.features import InventoryLinearFeatures, MLPFeatures, stack_module_params
+from netpg_torchrl.modules.mellowmax import mellowmax, mellowmax_others
+from netpg_torchrl.modules.policy import CoupledPolicy
+
+__all__ = [
+    "BeliefInit",
+    "CoupledCategoricalHead",
+    "CoupledPolicy",
+    "InventoryLinearFeatures",
+    "MLPFeatures",
+    "diagonal_mask",
+    "grad_to_diagonal",
+    "make_belief_copies",
+    "mellowmax",
+    "mellowmax_others",
+    "paper_parameters",
+    "sample_categorical",
+    "stack_module_params",
+    "true_parameters",
+]

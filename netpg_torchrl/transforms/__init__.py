@@ -1,0 +1,14 @@
+"""Transforms on parameter copies: consensus (eq. ``eq_local_update``) and belief error."""
+
+from __future__ import annotations
+
+from netpg_torchrl.transforms.belief_error import belief_error, belief_sq_distances
+from netpg_torchrl.transforms.consensus import ConsensusTransform, consensus_mix, consensus_td
+
+__all__ = [
+    "ConsensusTransform",
+    "belief_error",
+    "belief_sq_distances",
+    "consensus_mix",
+    "consensus_td",
+]

@@ -1,0 +1,134 @@
+"""The training loop of networked policy gradient play (Algorithm ``alg_DFP``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from netpg_torchrl.modules.beliefs import _diag
+from netpg_torchrl.objectives.schedules import PolynomialDecay
+from netpg_torchrl.transforms.belief_error import belief_error
+
+__all__ = ["NetPGTrainer", "holder_gradient_norm", "METRICS"]
+
+#: Per-iteration metrics, each ``[*R]`` (one value per replication).
+METRICS: dict[str, str] = {
+    "reward": "mean over agents of the second-horizon return hat Q_i(s_T1, a_T1) (eq. eq_r_info)",
+    "return_estimate": "mean over agents of hat R_i, the estimator's value (q, advantage or td)",
+    "grad_norm": "(1/N) sum_i ||hat(nabla)_i u_i||, the stochastic gradient norm (eq. eq_def_sg)",
+    "belief_error": "1/(N(N-1)) sum_i sum_{j!=i} ||theta_j - hat(theta)^i_j|| after consensus",
+    "alpha": "the step size alpha_t = alpha_0 / t^beta used at this iteration",
+    "env_steps": "environment steps (all lanes) spent by this iteration's collection",
+}
+
+
+def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
+    """``||grad of theta_i||`` for each holder, from the ``.grad`` of the copies' diagonal: ``[*R, N]``."""
+    total = None
+    nb = copies.batch_dims
+    for leaf in copies.values(include_nested=True, leaves_only=True):
+        if leaf.grad is None:
+            continue
+        d = _diag(leaf.grad, nb)  # [*R, N, *P]
+        sq = d.pow(2).reshape(*d.shape[: nb - 1], -1).sum(-1)
+        total = sq if total is None else total + sq
+    if total is None:
+        raise RuntimeError("no gradient on the parameter copies: call loss.backward() first.")
+    return total.sqrt()
+
+
+class NetPGTrainer:
+    """collect -> loss -> step -> consensus, vectorised over replications.
+
+    One :meth:`step` is one iteration ``t`` of Algorithm ``alg_DFP``: every agent
+    estimates its gradient with the two-horizon collector (acting and scoring with
+    its own beliefs), takes the step ``theta_i <- theta_i + alpha_t hat(nabla)_i u_i``
+    (eq. ``eq_pg``; implemented as SGD on ``loss_netpg = -surrogate``), then the
+    copies are mixed by consensus (eq. ``eq_local_update``) over ``G_t``.
+
+    Args:
+        collector: a :class:`~netpg_torchrl.collectors.TwoHorizonCollector`.
+        loss: a :class:`~netpg_torchrl.objectives.NetPGLoss` on the same policy.
+        consensus: a :class:`~netpg_torchrl.transforms.ConsensusTransform`, or ``None``
+            for independent learners that keep no beliefs.
+        alpha0: initial step size ``alpha_0 > 0``.
+        beta: decay exponent (``alpha_t = alpha_0 / t^beta``, Assumption ``as_step``).
+    """
+
+    def __init__(
+        self,
+        *,
+        collector,
+        loss: torch.nn.Module,
+        consensus=None,
+        alpha0: float,
+        beta: float = 0.5,
+    ):
+        if not alpha0 > 0:
+            raise ValueError(f"alpha0={alpha0} must be positive.")
+        self.collector = collector
+        self.loss = loss
+        self.consensus = consensus
+        self.copies = loss.policy.copies
+        self.optimizer = torch.optim.SGD(self.copies.parameters(), lr=float(alpha0))
+        self.scheduler = PolynomialDecay(self.optimizer, beta=beta)
+        self.iteration = 0
+
+    @property
+    def policy(self):
+        return self.loss.policy
+
+    def step(self) -> TensorDict:
+        """Runs one iteration and returns its metrics (batch ``[*R]``)."""
+        batch = self.collector.collect()
+        self.optimizer.zero_grad(set_to_none=True)
+        out = self.loss(batch)
+        out["loss_netpg"].backward()
+        grad_norm = holder_gradient_norm(self.copies).mean(-1)
+        alpha = self.optimizer.param_groups[0]["lr"]
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.consensus is not None:
+            self.consensus.mix_(self.copies, step=self.iteration)
+        self.iteration += 1
+        rep = self.copies.batch_size[:-2]
+        with torch.no_grad():
+            err = belief_error(self.copies) if self.consensus is not None else torch.zeros(rep)
+        return TensorDict(
+            {
+                "reward": out["reward_estimate"].detach(),
+                "return_estimate": out["return_estimate"].detach(),
+                "grad_norm": grad_norm.detach(),
+                "belief_error": err,
+                "alpha": torch.full(rep, alpha),
+                "env_steps": batch["env_steps"].to(torch.float32),
+            },
+            batch_size=rep,
+        )
+
+    def train(
+        self,
+        n_iterations: int,
+        *,
+        callback: Callable[[int, TensorDict], None] | None = None,
+        progress: bool = False,
+    ) -> TensorDict:
+        """Runs ``n_iterations`` and returns the stacked metrics ``[T, *R]``."""
+        if n_iterations < 1:
+            raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
+        it = range(n_iterations)
+        if progress:
+            from tqdm.auto import tqdm
+
+            it = tqdm(it, desc="NetPG", unit="it")
+        history = []
+        for _ in it:
+            m = self.step()
+            history.append(m)
+            if callback is not None:
+                callback(self.iteration, m)
+            if progress:
+                it.set_postfix(reward=f"{m['reward'].mean().item():.3f}")
+        return torch.stack(history, 0)

@@ -1,0 +1,89 @@
+"""Builds the paper's Section V setup: NetPG on the newsvendor game with the eq. ``eq_policy`` heads."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+from netpg_torchrl.collectors.two_horizon import Estimator, TwoHorizonCollector, lanes_for
+from netpg_torchrl.envs.newsvendor import NewsvendorEnv
+from netpg_torchrl.graphs import graph_from_name
+from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
+from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead
+from netpg_torchrl.modules.features import InventoryLinearFeatures
+from netpg_torchrl.modules.policy import CoupledPolicy
+from netpg_torchrl.objectives.netpg import NetPGLoss
+from netpg_torchrl.trainers.netpg import NetPGTrainer
+from netpg_torchrl.transforms.consensus import ConsensusTransform
+
+__all__ = ["make_newsvendor_netpg", "seed_streams"]
+
+PolicyKind = Literal["coupled", "independent"]
+
+
+def seed_streams(seed: int, names: tuple[str, ...]) -> dict[str, torch.Generator]:
+    """One generator per named random stream, derived from ``seed`` (no global RNG)."""
+    return {
+        n: torch.Generator().manual_seed(int(seed) * 1_000_003 + i) for i, n in enumerate(names)
+    }
+
+
+def make_newsvendor_netpg(
+    *,
+    n_agents: int = 5,
+    n_replications: int = 100,
+    estimator: Estimator = "advantage",
+    policy: PolicyKind = "coupled",
+    topology: str = "tv_star",
+    period: int = 5,
+    weights: str = "equal",
+    gamma: float = 0.95,
+    alpha0: float = 1.0,
+    beta: float = 0.5,
+    init_std: float = 0.3,
+    belief_init: BeliefInit = "independent",
+    seed: int = 0,
+    demand: float = 1.0,
+    opportunity_cost: float = 0.3,
+    inventory_cost: float = 0.1,
+    initial_inventory: float = 1.0,
+    unbiased_scale: bool = True,
+) -> NetPGTrainer:
+    """The TorchRL pipeline for one configuration, ``n_replications`` runs as a batch dim.
+
+    ``policy="independent"`` drops the mellowmax coupling and the beliefs (the
+    paper's "Ind" baseline): same estimator, same env, no consensus.
+    """
+    if policy not in ("coupled", "independent"):
+        raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
+    if n_replications < 1:
+        raise ValueError(f"n_replications={n_replications} must be >= 1.")
+    g = seed_streams(seed, ("init", "beliefs", "actions", "horizons"))
+    theta = paper_parameters(n_replications, n_agents, std=init_std, generator=g["init"])
+    coupled = policy == "coupled"
+    copies = make_belief_copies(
+        theta, init=belief_init if coupled else "exact", scale=init_std, generator=g["beliefs"]
+    )
+    head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
+    actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
+    env = NewsvendorEnv(
+        n_agents=n_agents,
+        demand=demand,
+        opportunity_cost=opportunity_cost,
+        inventory_cost=inventory_cost,
+        initial_inventory=initial_inventory,
+        batch_size=[n_replications, lanes_for(estimator)],
+        seed=seed,
+    )
+    collector = TwoHorizonCollector(
+        env, actor, gamma=gamma, estimator=estimator, generator=g["horizons"]
+    )
+    loss = NetPGLoss(actor, estimator=estimator, gamma=gamma, unbiased_scale=unbiased_scale)
+    consensus = None
+    if coupled:
+        graph = graph_from_name(topology, n_agents, period=period)
+        consensus = ConsensusTransform(graph, weights=weights)
+    return NetPGTrainer(
+        collector=collector, loss=loss, consensus=consensus, alpha0=alpha0, beta=beta
+    )

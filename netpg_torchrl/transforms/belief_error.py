@@ -1,0 +1,56 @@
+"""Local belief error of the paper's Fig. ``fig_net_top`` / Lemma ``lemma_local_conv``.
+
+    e = 1 / (N (N - 1)) sum_i sum_{j != i} || theta_j - hat theta^i_j ||
+
+with ``theta_j`` the owner's own copy ``copies[..., j, j]`` and the norm taken over
+every parameter entry of owner ``j`` in every leaf (squares summed across leaves,
+then one square root). Copies use the layout of
+:mod:`netpg_torchrl.transforms.consensus` (batch dims ``[*R, N_holder, N_owner]``).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+__all__ = ["belief_error", "belief_sq_distances"]
+
+
+def belief_sq_distances(copies: TensorDictBase) -> torch.Tensor:
+    """``||theta_j - hat theta^i_j||^2`` summed over all leaves: ``[*R, N_holder, N_owner]``.
+
+    The diagonal is zero by construction.
+    """
+    if not isinstance(copies, TensorDictBase):
+        raise TypeError(f"copies must be a TensorDict, got {type(copies).__name__}.")
+    bs = copies.batch_size
+    if len(bs) < 2 or bs[-1] != bs[-2]:
+        raise ValueError(
+            "copies must have batch dims [*R, N_holder, N_owner] with N_holder == N_owner, "
+            f"got batch_size {tuple(bs)}."
+        )
+    b = copies.batch_dims
+    total: torch.Tensor | None = None
+    # A loop over leaves (parameter tensors), not over agents or replications.
+    for leaf in copies.values(include_nested=True, leaves_only=True):
+        # Owners' true parameters theta_j = copies[..., j, j, *P], shaped [*R, 1, N, *P]
+        # so they broadcast over the holder dim.
+        own = leaf.diagonal(dim1=b - 2, dim2=b - 1).movedim(-1, b - 2).unsqueeze(b - 2)
+        sq = (leaf - own).square().reshape(*bs, -1).sum(-1)
+        total = sq if total is None else total + sq
+    if total is None:
+        return torch.zeros(bs, device=copies.device)
+    return total
+
+
+def belief_error(copies: TensorDictBase) -> torch.Tensor:
+    """Average belief error ``[*R]`` over the ``N (N - 1)`` holder/owner pairs ``i != j``.
+
+    A detached diagnostic (computed under ``no_grad``: the square root has no
+    finite gradient at zero error). Zero when ``N = 1`` (no pairs).
+    """
+    with torch.no_grad():
+        dist = belief_sq_distances(copies).sqrt()
+        n = copies.batch_size[-1]
+        # The diagonal is exactly zero, so summing everything sums over j != i.
+        return dist.sum((-2, -1)) / max(n * (n - 1), 1)
