@@ -19,12 +19,19 @@ from torch.func import functional_call
 __all__ = ["InventoryLinearFeatures", "MLPFeatures"]
 
 
-def _split_lanes(obs: torch.Tensor, rep_shape: torch.Size, name: str) -> tuple[int, ...]:
+def _split_lanes(
+    obs: torch.Tensor, rep_shape: torch.Size, name: str, n_agents: int | None = None
+) -> tuple[int, ...]:
     nr = len(rep_shape)
-    if obs.ndim < nr + 2 or obs.shape[:nr] != rep_shape:
+    # The agent dim is checked too: a size-1 agent dim would otherwise broadcast
+    # silently (every agent would see agent 0's observation).
+    bad_n = n_agents is not None and obs.ndim >= 2 and obs.shape[-2] != n_agents
+    if obs.ndim < nr + 2 or obs.shape[:nr] != rep_shape or bad_n:
+        n = "N" if n_agents is None else n_agents
         raise ValueError(
-            f"observation {name} has shape {tuple(obs.shape)}; expected [*replications={tuple(rep_shape)}, "
-            "*lanes, n_agents, features]. Give the env a batch size that starts with the replication dims."
+            f"observation {name} has shape {tuple(obs.shape)}; expected "
+            f"[*replications={tuple(rep_shape)}, *lanes, n_agents={n}, features]. Give the env a "
+            "batch size that starts with the replication dims."
         )
     return tuple(obs.shape[nr:-2])
 
@@ -39,7 +46,7 @@ class InventoryLinearFeatures(nn.Module):
     def forward(self, params: TensorDictBase, obs: torch.Tensor, n_rep_dims: int) -> torch.Tensor:
         theta = params.get("theta")
         rep = theta.shape[:n_rep_dims]
-        lanes = _split_lanes(obs, rep, "('agents', 'inventory')")
+        lanes = _split_lanes(obs, rep, "('agents', 'inventory')", params.batch_size[-1])
         agent_dims = params.batch_dims - n_rep_dims
         theta = theta.reshape(*rep, *([1] * len(lanes)), *theta.shape[n_rep_dims:])
         s = obs[..., 0]  # [*R, *L, N]
@@ -63,7 +70,7 @@ class MLPFeatures(nn.Module):
 
     def forward(self, params: TensorDictBase, obs: torch.Tensor, n_rep_dims: int) -> torch.Tensor:
         rep = params.batch_size[:n_rep_dims]
-        lanes = _split_lanes(obs, rep, "('agents', 'observation')")
+        lanes = _split_lanes(obs, rep, "('agents', 'observation')", params.batch_size[-1])
         agent_dims = params.batch_dims - n_rep_dims
         n = obs.shape[-2]
         r = int(torch.Size(rep).numel())

@@ -63,13 +63,26 @@ class CoupledPolicy(TensorDictModuleBase):
     def copies(self) -> TensorDictBase:
         return self.head.copies
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _observation(self, tensordict: TensorDictBase) -> torch.Tensor:
         obs = tensordict.get(self.observation_key, None)
         if obs is None:
             raise KeyError(
                 f"CoupledPolicy needs the key {self.observation_key!r} in its input; the tensordict has "
                 f"{sorted(map(str, tensordict.keys(True, True)))}. Set observation_key= to the env's key."
             )
+        # Checked here, where the key is known: the feature maps can only name a default key.
+        rep, n = self.head.replication_shape, self.head.n_agents
+        nr = len(rep)
+        if obs.ndim < nr + 2 or obs.shape[:nr] != rep or obs.shape[-2] != n:
+            raise ValueError(
+                f"observation {self.observation_key!r} has shape {tuple(obs.shape)}; expected "
+                f"[*replications={tuple(rep)}, *lanes, n_agents={n}, features]. Give the env a "
+                "batch size that starts with the replication dims of the parameter copies."
+            )
+        return obs
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = self._observation(tensordict)
         deterministic = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
         out = self.head.act(obs, self.generator, deterministic)
         tensordict.set(self.action_key, out.pop("action"))
@@ -81,7 +94,7 @@ class CoupledPolicy(TensorDictModuleBase):
     def holder_log_prob_sum(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``sum_n log pi_n(a_n | s)`` under each holder's copies: ``[*B, N_holder]``."""
         return self.head.holder_log_prob_sum(
-            tensordict.get(self.observation_key), tensordict.get(self.action_key)
+            self._observation(tensordict), tensordict.get(self.action_key)
         )
 
 

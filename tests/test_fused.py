@@ -1,0 +1,180 @@
+"""The fused engine against the library's TorchRL pieces and slow references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.stats import norm
+
+from netpg_torchrl.graphs import ErdosRenyiGraph, equal_neighbor_weights, graph_from_name
+from netpg_torchrl.modules import (
+    CoupledCategoricalHead,
+    InventoryLinearFeatures,
+    make_belief_copies,
+)
+from netpg_torchrl.modules.beliefs import paper_parameters
+from netpg_torchrl.objectives.paper_score import paper_score_bl
+from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
+from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
+
+
+def _tv_star():
+    return graph_from_name("tv_star", 5)
+
+
+@pytest.mark.parametrize("coupled", [True, False])
+def test_paper_score_matches_autograd(coupled):
+    g = torch.Generator().manual_seed(0)
+    R, N = 6, 5
+    copies = make_belief_copies(
+        paper_parameters(R, N, std=1.0, generator=g), init="noisy", scale=0.5, generator=g
+    )
+    head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
+    inv = torch.rand(R, N, 1, generator=g)
+    a = torch.randint(0, N, (R, N), generator=g)
+    head.holder_log_prob_sum(inv, a).sum().backward()
+    grad = head.copies["theta"].grad
+    ref = torch.diagonal(grad, dim1=1, dim2=2).permute(0, 3, 1, 2)  # [R, N, K, 2]
+    theta_bl = head.copies["theta"].detach().permute(1, 2, 3, 4, 0)
+    out = paper_score_bl(theta_bl, inv[..., 0].T, a.T, coupled).permute(3, 0, 1, 2)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    # per-run flags select per run
+    flags = torch.tensor([coupled, not coupled] * 3)
+    mixed = paper_score_bl(theta_bl, inv[..., 0].T, a.T, flags).permute(3, 0, 1, 2)
+    torch.testing.assert_close(mixed[0::2], ref[0::2], atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(mixed[1::2], ref[1::2], atol=1e-3)
+
+
+def _gradients_both_ways(estimator, coupled, R):
+    """Per-replication gradient estimates at the same theta from the TorchRL pipeline
+    (collector + NetPGLoss + autograd) and from the fused engine (closed form)."""
+    tr = make_newsvendor_netpg(
+        n_replications=R,
+        estimator=estimator,
+        policy="coupled" if coupled else "independent",
+        belief_init="noisy",
+        init_std=2.0,
+        gamma=0.6,  # short horizons: cheap, and a strong signal per sample
+        seed=1,
+    )
+    theta0 = tr.copies["theta"].detach().clone()
+    tr.loss(tr.collector.collect())["loss_netpg"].backward()
+    ref = torch.diagonal(-tr.copies["theta"].grad, dim1=1, dim2=2).permute(0, 3, 1, 2).double()
+    e = FusedNewsvendorNetPG(
+        [FusedRunSpec("x", coupled=coupled, graph=_tv_star())],
+        n_replications=R,
+        estimator=estimator,
+        gamma=0.6,
+        seed=7,
+    )
+    e.set_parameters(theta0)
+    return e.collect_gradients().double(), ref
+
+
+def _z_threshold(n_coords: int, alpha: float = 1e-3) -> float:
+    return float(norm.ppf(1 - alpha / (2 * n_coords)))  # two-sided, Bonferroni over coordinates
+
+
+@pytest.mark.parametrize(
+    ("estimator", "coupled"), [("advantage", True), ("td", True), ("q", False)]
+)
+def test_fused_gradient_mean_matches_torchrl_pipeline(estimator, coupled):
+    """Both are unbiased for the same grad u(theta): their means must agree within noise."""
+    R = 3000
+    g, ref = _gradients_both_ways(estimator, coupled, R)
+    se = (g.var(0) / R + ref.var(0) / R).sqrt()
+    z = ((g.mean(0) - ref.mean(0)) / se).abs()
+    assert z.max() < _z_threshold(z.numel()), f"max |z| = {z.max():.2f}"
+
+
+def test_fused_vs_pipeline_check_has_power():
+    """Where the gradient is resolved, an estimate off by a factor 2 is rejected."""
+    R = 8000
+    g, ref = _gradients_both_ways("q", True, R)
+    se = (g.var(0) / R + ref.var(0) / R).sqrt()
+    zmax = _z_threshold(g[0].numel())
+    assert ((g.mean(0) - ref.mean(0)) / se).abs().max() < zmax
+    snr = (ref.mean(0) / (ref.std(0) / R**0.5)).abs()
+    assert snr.max() > zmax  # the gradient is resolved, so the comparison is not vacuous
+    assert ((2.0 * g.mean(0) - ref.mean(0)) / se).abs().max() > zmax
+
+
+def _engine(**kw):
+    specs = kw.pop(
+        "specs",
+        [
+            FusedRunSpec("cpl", coupled=True, alpha0=0.5, beta=0.5, graph=_tv_star()),
+            FusedRunSpec("ind", coupled=False, alpha0=0.1, beta=0.75),
+        ],
+    )
+    return FusedNewsvendorNetPG(specs, n_replications=kw.pop("R", 4), **kw)
+
+
+def test_run_metrics_layout_schedule_and_determinism():
+    m1 = _engine(seed=3).run(6)
+    m2 = _engine(seed=3).run(6)
+    assert m1.batch_size == torch.Size([6, 2, 4])
+    for k in ("reward", "return_estimate", "grad_norm", "belief_error", "alpha"):
+        assert torch.equal(m1[k], m2[k]), k
+        assert torch.isfinite(m1[k]).all()
+    t = torch.arange(1, 7, dtype=torch.float64)
+    torch.testing.assert_close(m1["alpha"][:, 0, 0], (0.5 / t**0.5).to(torch.float32).double())
+    torch.testing.assert_close(m1["alpha"][:, 1, 0], (0.1 / t**0.75).to(torch.float32).double())
+    assert (m1["belief_error"][:, 1] == 0).all()  # independent learners keep no beliefs
+    assert (m1["belief_error"][:, 0] > 0).all()
+    assert not torch.equal(m1["reward"], _engine(seed=4).run(6)["reward"])
+
+
+def test_update_applies_step_then_consensus_like_slow_loop():
+    e = _engine(R=3, seed=5)
+    while not bool(e.finished().all()):
+        e.step()
+    idx = torch.arange(e.B)
+    before = e.parameters().clone()  # [B, N, N, K, 2]
+    grad = e.gradients(idx).permute(3, 0, 1, 2)  # [B, N, K, 2]
+    e._update(idx, lambda *a: None)
+    after = e.parameters()
+    N = e.N
+    w = equal_neighbor_weights(_tv_star().adjacency(0))
+    for b in range(e.B):
+        coupled = bool(e.coupled[b])
+        alpha = float(e.alpha0[b])  # first iteration: alpha_1 = alpha_0
+        stepped = before[b].clone()
+        for i in range(N):
+            stepped[i, i] += alpha * grad[b, i]
+        expect = stepped.clone()
+        if coupled:
+            for i in range(N):
+                for j in range(N):
+                    if i != j:
+                        expect[i, j] = sum(w[i, l] * stepped[l, j] for l in range(N))
+        torch.testing.assert_close(after[b], expect, atol=1e-5, rtol=1e-5)
+    assert (e.it == 1).all()
+
+
+def test_errors_name_the_argument():
+    with pytest.raises(ValueError, match="needs a communication graph"):
+        FusedNewsvendorNetPG([FusedRunSpec("x", coupled=True)], n_replications=2)
+    with pytest.raises(ValueError, match="periodic graph"):
+        FusedNewsvendorNetPG(
+            [FusedRunSpec("x", graph=ErdosRenyiGraph(5, 0.5, generator=torch.Generator()))],
+            n_replications=2,
+        )
+    with pytest.raises(ValueError, match="alpha0"):
+        FusedNewsvendorNetPG([FusedRunSpec("x", alpha0=0.0, graph=_tv_star())], n_replications=2)
+    with pytest.raises(ValueError, match="beta"):
+        FusedNewsvendorNetPG([FusedRunSpec("x", beta=1.5, graph=_tv_star())], n_replications=2)
+    with pytest.raises(ValueError, match="n_replications"):
+        FusedNewsvendorNetPG([FusedRunSpec("x", graph=_tv_star())], n_replications=0)
+    with pytest.raises(ValueError, match="estimator"):
+        FusedNewsvendorNetPG(
+            [FusedRunSpec("x", graph=_tv_star())], n_replications=1, estimator="sarsa"
+        )
+    with pytest.raises(ValueError, match="gamma"):
+        FusedNewsvendorNetPG([FusedRunSpec("x", graph=_tv_star())], n_replications=1, gamma=1.0)
+    e = _engine(R=1)
+    with pytest.raises(ValueError, match="expected"):
+        e.set_parameters(torch.zeros(1, 5, 5, 5, 2))
+    assert math.isfinite(float(e.run(1)["reward"].sum()))

@@ -1,0 +1,239 @@
+"""The NetPG surrogate (eq. ``eq_def_sg``) and the return estimators (appendix ``sec_sgd_R``)."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from netpg_torchrl.collectors import TwoHorizonCollector, lanes_for
+from netpg_torchrl.envs import NewsvendorEnv
+from netpg_torchrl.modules import (
+    CoupledCategoricalHead,
+    CoupledPolicy,
+    InventoryLinearFeatures,
+    make_belief_copies,
+    paper_parameters,
+)
+from netpg_torchrl.objectives import NetPGLoss, estimate_return
+
+R, N = 6, 3
+GAMMA = 0.8
+INV_KEY = ("agents", "inventory")
+
+
+def _gen(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+# ------------------------------------------------------------- estimate_return
+def _estimates(seed: int = 0) -> dict[str, torch.Tensor]:
+    g = _gen(seed)
+    names = ("q_value", "value", "reward_t1", "next_value")
+    return {n: torch.randn(R, N, 1, generator=g, dtype=torch.float64) for n in names}
+
+
+def test_estimate_return_formulas():
+    e = _estimates()
+    q, v, r, nv = e["q_value"], e["value"], e["reward_t1"], e["next_value"]
+    assert torch.equal(estimate_return("q", **e, gamma=GAMMA), q)
+    assert torch.equal(estimate_return("q", q_value=q, gamma=GAMMA), q)
+    torch.testing.assert_close(estimate_return("advantage", **e, gamma=GAMMA), q - v)
+    torch.testing.assert_close(estimate_return("td", **e, gamma=GAMMA), r + GAMMA * nv - v)
+
+
+@pytest.mark.parametrize(
+    "estimator, drop, name",
+    [
+        ("advantage", "value", "value"),
+        ("td", "reward_t1", "reward_T1"),
+        ("td", "next_value", "next_value"),
+    ],
+)
+def test_estimate_return_missing_input(estimator, drop, name):
+    e = _estimates()
+    e[drop] = None
+    with pytest.raises(KeyError, match=rf"the .{estimator}. estimator needs .*{name}"):
+        estimate_return(estimator, **e, gamma=GAMMA)
+
+
+def test_estimate_return_unknown_estimator():
+    with pytest.raises(ValueError, match="estimator='gae' is not one of"):
+        estimate_return("gae", **_estimates(), gamma=GAMMA)
+
+
+# ------------------------------------------------------------------ the loss
+def _setup(estimator: str, coupled: bool = True, seed: int = 0):
+    p = paper_parameters(R, N, std=1.0, generator=_gen(seed), dtype=torch.float64)
+    copies = make_belief_copies(
+        p, init="independent" if coupled else "exact", scale=1.0, generator=_gen(seed + 1)
+    )
+    head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
+    policy = CoupledPolicy(head, observation_key=INV_KEY, generator=_gen(seed + 2))
+    env = NewsvendorEnv(
+        n_agents=N, batch_size=[R, lanes_for(estimator)], seed=0, dtype=torch.float64
+    )
+    col = TwoHorizonCollector(
+        env, policy, gamma=GAMMA, estimator=estimator, generator=_gen(seed + 3)
+    )
+    return policy, col.collect()
+
+
+def _r_hat(batch, estimator: str) -> torch.Tensor:
+    """``hat R_i`` per (replication, agent) from the formulas, ``[R, N]``."""
+    a = batch["agents"]
+    q = a["q_value"][..., 0]
+    if estimator == "q":
+        return q
+    if estimator == "advantage":
+        return q - a["value"][..., 0]
+    return a["reward_T1"][..., 0] + GAMMA * a["next_value"][..., 0] - a["value"][..., 0]
+
+
+def _slow_loss_grad(policy, batch, estimator: str, coupled: bool, scale: float) -> torch.Tensor:
+    """``-scale * valid * hat R_i * d/dtheta_i sum_n log pi_n(a_n | s_T1; hat theta^i)``,
+    one holder at a time with autograd; zero on the beliefs (off-diagonal)."""
+    theta = policy.copies["theta"].detach()
+    s, action = batch[INV_KEY][..., 0], batch["agents", "action"]
+    r_hat, valid = _r_hat(batch, estimator), batch["valid"]
+    grad = torch.zeros_like(theta)
+    for r, i in itertools.product(range(R), range(N)):
+        own = theta[r, i, i].clone().requires_grad_()
+        view = [own if j == i else theta[r, i, j] for j in range(N)]
+        x = [view[j][:, 0] + view[j][:, 1] * s[r, j] for j in range(N)]
+        total = 0.0
+        for n in range(N):
+            z = x[n]
+            if coupled:
+                others = sum(torch.exp(x[j]) for j in range(N) if j != n) / (N - 1)
+                z = z - torch.log(others)
+            total = total + torch.log_softmax(z, -1)[action[r, n]]
+        (g,) = torch.autograd.grad(total, own)
+        grad[r, i, i] = -scale * float(valid[r]) * r_hat[r, i] * g
+    return grad
+
+
+@pytest.mark.parametrize(
+    "estimator, coupled", [("q", True), ("advantage", True), ("td", True), ("advantage", False)]
+)
+def test_gradient_matches_per_holder_autograd_reference(estimator, coupled):
+    policy, batch = _setup(estimator, coupled)
+    loss = NetPGLoss(policy, estimator=estimator, gamma=GAMMA)
+    loss(batch)["loss_netpg"].backward()
+    expected = _slow_loss_grad(policy, batch, estimator, coupled, 1 / (1 - GAMMA))
+    assert expected.abs().sum() > 0
+    torch.testing.assert_close(policy.copies["theta"].grad, expected)
+
+
+def test_unbiased_scale_false_is_the_literal_eq_def_sg():
+    policy, batch = _setup("advantage")
+    NetPGLoss(policy, estimator="advantage", gamma=GAMMA, unbiased_scale=False)(batch)[
+        "loss_netpg"
+    ].backward()
+    expected = _slow_loss_grad(policy, batch, "advantage", True, 1.0)
+    torch.testing.assert_close(policy.copies["theta"].grad, expected)
+
+
+def test_loss_value_and_diagnostics():
+    policy, batch = _setup("td")
+    out = NetPGLoss(policy, estimator="td", gamma=GAMMA)(batch)
+    assert set(out.keys()) == {"loss_netpg", "reward_estimate", "return_estimate"}
+    assert out["loss_netpg"].shape == () and out["loss_netpg"].requires_grad
+    for name in ("reward_estimate", "return_estimate"):
+        assert out[name].shape == (R,) and not out[name].requires_grad
+    r_hat = _r_hat(batch, "td")
+    torch.testing.assert_close(out["reward_estimate"], batch["agents", "q_value"][..., 0].mean(-1))
+    torch.testing.assert_close(out["return_estimate"], r_hat.mean(-1))
+    # the loss is the sum over replications and holders of -c hat R_i sum_n log pi_n
+    score = policy.holder_log_prob_sum(batch).detach()
+    expected = -(r_hat * score).sum() / (1 - GAMMA)
+    torch.testing.assert_close(out["loss_netpg"].detach(), expected)
+
+
+def test_invalid_rows_contribute_zero_gradient():
+    policy, batch = _setup("advantage")
+    loss = NetPGLoss(policy, estimator="advantage", gamma=GAMMA)
+    loss(batch)["loss_netpg"].backward()
+    full = policy.copies["theta"].grad.clone()
+    policy.zero_grad()
+    batch["valid"][[0, 3]] = False
+    loss(batch)["loss_netpg"].backward()
+    g = policy.copies["theta"].grad
+    assert (g[[0, 3]] == 0).all()
+    keep = [1, 2, 4, 5]
+    assert (full[[0, 3]] != 0).any()
+    torch.testing.assert_close(g[keep], full[keep])
+
+
+def test_missing_valid_means_all_valid():
+    policy, batch = _setup("q")
+    loss = NetPGLoss(policy, estimator="q", gamma=GAMMA)
+    torch.testing.assert_close(
+        loss(batch.exclude("valid"))["loss_netpg"], loss(batch)["loss_netpg"]
+    )
+
+
+def test_set_keys_remaps_inputs():
+    policy, batch = _setup("td")
+    loss = NetPGLoss(policy, estimator="td", gamma=GAMMA)
+    ref = loss(batch)["loss_netpg"].detach()
+    renamed = {
+        "q_value": ("agents", "q"),
+        "value": ("agents", "v"),
+        "reward_T1": ("agents", "r0"),
+        "next_value": ("agents", "v1"),
+        "action": ("agents", "joint_action"),
+        "valid": "ok",
+    }
+    moved = batch.clone()
+    for field, new in renamed.items():
+        old = getattr(loss.tensor_keys, field)
+        moved.set(new, moved.get(old))
+        moved = moved.exclude(old)
+    with pytest.raises(KeyError):
+        loss(moved)
+    loss.set_keys(**renamed)
+    torch.testing.assert_close(loss(moved)["loss_netpg"].detach(), ref)
+    assert ("agents", "action") not in moved.keys(True), "the input must not be modified"
+
+
+def test_set_keys_unknown_key():
+    policy, _ = _setup("q")
+    with pytest.raises(ValueError, match="q_val is not an accepted tensordict key"):
+        NetPGLoss(policy, estimator="q", gamma=GAMMA).set_keys(q_val=("agents", "q"))
+
+
+def test_missing_key_error_names_the_key():
+    policy, batch = _setup("q")
+    loss = NetPGLoss(policy, estimator="q", gamma=GAMMA)
+    with pytest.raises(KeyError, match=r"NetPGLoss needs \(.*agents.*q_value.*\) in its input"):
+        loss(batch.exclude(("agents", "q_value")))
+    adv = NetPGLoss(policy, estimator="advantage", gamma=GAMMA)
+    with pytest.raises(KeyError, match=r"'advantage' estimator needs .*value"):
+        adv(batch)
+
+
+def test_constructor_errors():
+    policy, _ = _setup("q")
+    with pytest.raises(ValueError, match="estimator='mc' is not one of"):
+        NetPGLoss(policy, estimator="mc", gamma=GAMMA)
+    with pytest.raises(ValueError, match="gamma=1.0 must lie"):
+        NetPGLoss(policy, estimator="q", gamma=1.0)
+
+
+def test_loss_accepts_any_batch_of_the_documented_layout():
+    # a hand-made batch: no collector needed, and any values of hat Q give a finite loss
+    policy, _ = _setup("q")
+    g = _gen(9)
+    td = TensorDict(
+        {
+            INV_KEY: torch.rand(R, N, 1, generator=g, dtype=torch.float64),
+            ("agents", "action"): torch.randint(0, N, (R, N), generator=g),
+            ("agents", "q_value"): torch.randn(R, N, 1, generator=g, dtype=torch.float64),
+        },
+        batch_size=[R],
+    )
+    out = NetPGLoss(policy, estimator="q", gamma=GAMMA)(td)
+    assert torch.isfinite(out["loss_netpg"])
