@@ -168,7 +168,7 @@ def main(argv=None):
         measure("torchrl_collector", reps, R=R, N=5, frames=R * 100 if q else R * 2000),
     ]
     ref = side[1]
-    print("\n== side by side: N=5, R=%d, advantage, coupled, tv_star (median of %d) ==" % (R, reps))
+    print(f"\n== side by side: N=5, R={R}, advantage, coupled, tv_star (median of {reps}) ==")
     print(
         f"{'implementation':22s} {'lane-steps/s':>14s} {'iters/s':>10s} {'x lane-steps':>13s} {'x iters':>9s} {'peak MB':>8s}"
     )
@@ -183,7 +183,7 @@ def main(argv=None):
             f"{r['name']:22s} {r['lane_steps_per_s']:14.0f} {r['iterations_per_s']:10.1f} {rl:13.2f} {ri:9.2f} {r['peak_rss_mb']:8.0f}"
         )
     scale_n = [measure("fused", 1, R=R, N=n, iters=3 if q else 20) for n in (5, 10, 20, 50)]
-    print("\n== fused engine vs N (R=%d) ==" % R)
+    print(f"\n== fused engine vs N (R={R}) ==")
     print(f"{'N':>4s} {'lane-steps/s':>14s} {'iters/s':>10s} {'us/lane-step':>13s} {'peak MB':>8s}")
     for r in scale_n:
         print(

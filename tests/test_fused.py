@@ -149,7 +149,7 @@ def test_update_applies_step_then_consensus_like_slow_loop():
             for i in range(N):
                 for j in range(N):
                     if i != j:
-                        expect[i, j] = sum(w[i, l] * stepped[l, j] for l in range(N))
+                        expect[i, j] = sum(w[i, m] * stepped[m, j] for m in range(N))
         torch.testing.assert_close(after[b], expect, atol=1e-5, rtol=1e-5)
     assert (e.it == 1).all()
 

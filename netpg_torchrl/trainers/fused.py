@@ -129,7 +129,7 @@ class FusedNewsvendorNetPG:
         self.update_every = int(update_every)
         self.dtype = dtype
         self.g = torch.Generator().manual_seed(int(seed))
-        C, R, N, K = len(self.specs), self.R, self.N, self.K
+        C, R, N = len(self.specs), self.R, self.N
         B = self.B = C * R
 
         # ---- per-run settings, run index b = c * R + r
