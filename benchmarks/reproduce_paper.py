@@ -16,6 +16,11 @@ T_f=2000, theta ~ N(0, 0.3^2), alpha_t = alpha_0 / sqrt(t).
   time-varying ring and time-varying star, with the advantage estimator and the
   alpha_0 chosen for it in Figure 1 (a second stage, after Figure 1's selection).
 
+Step-size units: by default the gradients are the literal eq. ``eq_def_sg`` (no
+``1/(1-gamma)`` factor), so that the grid alpha_0 in {10, 1, 0.1} is the paper's grid;
+the library's default ``unbiased_scale=True`` multiplies by ``1/(1-gamma) = 20``, which
+is the same as alpha_0 in {200, 20, 2} here (``--unbiased-scale`` runs that grid).
+
 Curves: per-replication exponential moving average with rate 0.05, then the mean and a
 95% confidence band over replications (mean +- 1.96 sd / sqrt(R)). Outputs in --out:
 one PNG per figure, `metrics.csv` (per iteration and configuration: mean and CI of every
@@ -82,6 +87,7 @@ def run_group(job: dict) -> dict:
         gamma=0.95,
         n_agents=job["n_agents"],
         seed=job["seed"],
+        unbiased_scale=job["unbiased_scale"],
     )
     t0 = time.perf_counter()
     metrics = engine.run(job["T"])
@@ -358,6 +364,13 @@ def main(argv=None) -> dict:
     p.add_argument(
         "--quick", action="store_true", help="3 replications x 20 iterations, one process"
     )
+    p.add_argument(
+        "--unbiased-scale",
+        action="store_true",
+        help="multiply the gradients by 1/(1-gamma) as the library does by default; without it "
+        "the literal eq. eq_def_sg is used, so that alpha_0 in {10, 1, 0.1} means what it meant "
+        "in the paper (the two differ by a constant factor only)",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.replications, args.iterations, args.processes = 3, 20, 1
@@ -378,6 +391,7 @@ def main(argv=None) -> dict:
             "T": T,
             "n_agents": N,
             "seed": args.seed * 100 + i,
+            "unbiased_scale": args.unbiased_scale,
         }
         for i, (est, cfgs) in enumerate(groups.items())
     ]
@@ -419,6 +433,7 @@ def main(argv=None) -> dict:
             "T": T,
             "n_agents": N,
             "seed": args.seed * 100 + 50,
+            "unbiased_scale": args.unbiased_scale,
         }
         bins = [
             [{**job, "configs": cfgs[i :: args.processes], "seed": job["seed"] + i}]
@@ -459,7 +474,9 @@ def main(argv=None) -> dict:
             "alphas": list(ALPHAS),
             "beta": 0.5,
             "belief_init": "independent N(0, 0.3^2) draws",
-            "unbiased_scale": "1/(1-gamma)",
+            "gradient_scale": "1/(1-gamma) (unbiased)"
+            if args.unbiased_scale
+            else "1: literal eq_def_sg, the paper's units for alpha_0",
             "seed": args.seed,
             "processes": args.processes,
         },

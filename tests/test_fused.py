@@ -178,3 +178,33 @@ def test_errors_name_the_argument():
     with pytest.raises(ValueError, match="expected"):
         e.set_parameters(torch.zeros(1, 5, 5, 5, 2))
     assert math.isfinite(float(e.run(1)["reward"].sum()))
+
+
+def test_example_fused_backend_end_to_end(tmp_path):
+    """`--backend fused` runs the same experiment layer (config, CSV, plot) with the fast engine."""
+    from netpg_torchrl.trainers.config import parse_args
+    from netpg_torchrl.trainers.run import run_experiment
+
+    cfg = parse_args(
+        [
+            "--backend",
+            "fused",
+            "--replications",
+            "3",
+            "--iterations",
+            "4",
+            "--logger",
+            "csv",
+            "--output-dir",
+            str(tmp_path),
+            "--no-progress",
+        ]
+    )
+    res = run_experiment(cfg, log=None)
+    assert res.metrics.batch_size == torch.Size([4, 3])
+    for key in ("reward", "grad_norm", "belief_error", "alpha", "env_steps"):
+        assert torch.isfinite(res.metrics[key]).all()
+    assert (tmp_path / "metrics.csv").exists() and (tmp_path / "config.yaml").exists()
+    resume = parse_args(["--backend", "fused", "--resume", "--output-dir", str(tmp_path)])
+    with pytest.raises(ValueError, match="no checkpoint"):
+        run_experiment(resume, log=None)

@@ -48,6 +48,7 @@ estimator unbiased for episodic games.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import torch
@@ -86,8 +87,19 @@ class TwoHorizonCollector:
         estimator: ``"q"``, ``"advantage"`` or ``"td"``.
         generator: the source of the horizons ``T1``, ``T2``.
         group: the agent group of the env's keys.
-        reward_key: defaults to ``(group, "reward")``.
+        reward_key: defaults to ``(group, "reward")``. A reward at the root (or under
+            another group), shaped ``[*R, L, 1]``, is shared by every agent: it is
+            broadcast to ``[*R, L, N, 1]``.
         max_steps: guard against runaway loops.
+        postproc: optional ``batch -> batch`` applied to every collected batch (as
+            TorchRL collectors' ``postproc``), e.g. a
+            :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline` that writes
+            ``(group, "baseline")`` and then fits itself on the batch.
+
+    Sub-envs that terminate are reset (``env.maybe_reset``, never to a saved state)
+    so that envs which refuse to step after ``done`` (PettingZoo) keep running; a
+    terminated lane contributes nothing afterwards. The loop stops early once every
+    lane has terminated (replications still before ``T1`` are then ``valid = False``).
     """
 
     def __init__(
@@ -103,6 +115,7 @@ class TwoHorizonCollector:
         reward_key: NestedKey | None = None,
         state_keys: tuple[NestedKey, ...] | None = None,
         max_steps: int = 1_000_000,
+        postproc: Callable[[TensorDictBase], TensorDictBase] | None = None,
     ):
         self.gamma = check_gamma(gamma)
         self.estimator = estimator
@@ -120,6 +133,7 @@ class TwoHorizonCollector:
         self.action_key = action_key or getattr(policy, "action_key", (group, "action"))
         self.reward_key = reward_key or (group, "reward")
         self.max_steps = int(max_steps)
+        self.postproc = postproc
         self.replication_shape = bs[:-1]
         if self.lanes > 1:
             if not getattr(env, "_supports_set_state", False):
@@ -166,9 +180,13 @@ class TwoHorizonCollector:
         alive = torch.ones(*rep, lanes, dtype=torch.bool, device=dev)
         valid = torch.ones(rep, dtype=torch.bool, device=dev)
         log_sg = torch.log(torch.tensor(sg, dtype=torch.float64))
+        steps = 0
         for t in range(last + 1):
             if lanes > 1:
-                td = self._restart_value_lanes(td, t, t1)
+                td, restarted = self._restart_value_lanes(td, t, t1)
+                # a restarted lane is as alive as the main lane it copies: a value lane
+                # that terminated during its own burn-in counts again from s_T1 / s_T1+1
+                alive = torch.where(restarted, alive[..., :1], alive)
             td = self.policy(td)
             at_t1 = t1 == t
             hit = bool(at_t1.any())
@@ -179,7 +197,8 @@ class TwoHorizonCollector:
                 saved = main if saved is None else _where(at_t1, main, saved)
                 valid = valid & ~(at_t1 & ~alive[..., 0])
             td = env.step(td)
-            r = td.get(("next", *_as_tuple(self.reward_key)))
+            steps = t + 1
+            r = self._agent_reward(td)
             k = t - start  # [*R, L]
             active = (k >= 0) & (k <= t2) & alive
             w = torch.exp(k.clamp_min(0).to(torch.float64) * log_sg).to(r.dtype)
@@ -188,8 +207,23 @@ class TwoHorizonCollector:
             if hit:
                 r0 = r.select(len(rep), 0)
                 reward_t1 = r0.clone() if reward_t1 is None else _where_t(at_t1, r0, reward_t1)
-            alive = alive & ~_lane_done(td, self.env)
+            done_now = _lane_done(td, self.env)
+            alive = alive & ~done_now
+            if bool(done_now.any()) and not bool(alive.any()):
+                # Every lane has terminated: nothing is left to accumulate, and the
+                # replications still before T1 have no state there (valid = False).
+                late = t1 > t
+                if bool(late.any()):
+                    main = td.select(*self.policy.in_keys, self.action_key, strict=False)
+                    main = main[..., 0].clone()
+                    saved = main if saved is None else _where(late, main, saved)
+                    r0 = torch.zeros_like(r.select(len(rep), 0))
+                    reward_t1 = r0 if reward_t1 is None else _where_t(late, r0, reward_t1)
+                    valid = valid & ~late
+                break
             td = step_mdp(td, **self._step_kwargs)
+            if bool(done_now.any()):
+                td = env.maybe_reset(td)
         assert saved is not None and acc is not None and reward_t1 is not None
         out = saved
         agents = {
@@ -206,24 +240,37 @@ class TwoHorizonCollector:
         out.set("T2", t2)
         out.set("valid", valid)
         # every lane of every replication steps until the slowest replication is done
-        out.set("env_steps", torch.full(rep, (last + 1) * lanes, dtype=torch.int64, device=dev))
-        return out
+        out.set("env_steps", torch.full(rep, steps * lanes, dtype=torch.int64, device=dev))
+        return out if self.postproc is None else self.postproc(out)
 
-    def _restart_value_lanes(self, td: TensorDictBase, t: int, t1: torch.Tensor) -> TensorDictBase:
-        """Reset lane 1 to ``s_T1`` at ``t = T1`` and lane 2 to ``s_{T1+1}`` at ``t = T1 + 1``."""
+    def _agent_reward(self, td: TensorDictBase) -> torch.Tensor:
+        """``("next", reward_key)`` as ``[*R, L, N, 1]``; a shared ``[*R, L, 1]`` reward is broadcast."""
+        r = td.get(("next", *_as_tuple(self.reward_key)))
+        nb = td.batch_dims
+        if r.ndim == nb + 1:
+            n = td.get(self.action_key).shape[nb]
+            r = r.unsqueeze(-2).expand(*r.shape[:-1], n, r.shape[-1])
+        return r
+
+    def _restart_value_lanes(
+        self, td: TensorDictBase, t: int, t1: torch.Tensor
+    ) -> tuple[TensorDictBase, torch.Tensor]:
+        """Reset lane 1 to ``s_T1`` at ``t = T1`` and lane 2 to ``s_{T1+1}`` at ``t = T1 + 1``.
+
+        Returns the new td and the ``[*R, L]`` mask of the lanes restarted."""
         masks = [torch.zeros_like(t1, dtype=torch.bool), t1 == t]
         if self.lanes > 2:
             masks.append(t1 + 1 == t)
         mask = torch.stack(masks, -1)  # [*R, L]
         if not bool(mask.any()):
-            return td
+            return td, mask
         state = td.select(*self.state_keys)
         main = state[..., 0].unsqueeze(-1).expand(state.batch_size)
         # The whole td goes in: torchrl merges a partial reset into it, so lanes
         # that are not reset keep their observations (not zeros).
         reset_td = td.clone(False).update(_where(mask, main, state))
         reset_td.set("_reset", mask.unsqueeze(-1))
-        return self.env.reset(reset_td, set_state=True)
+        return self.env.reset(reset_td, set_state=True), mask
 
     def shutdown(self) -> None:
         self.env.close()

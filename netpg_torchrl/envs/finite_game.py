@@ -138,8 +138,8 @@ def exact_value(game: FiniteMarkovPotentialGame, probs: torch.Tensor, gamma: flo
     per_agent = probs[:, torch.arange(game.n_agents), :]  # [S, N, K]
     pa = per_agent[:, torch.arange(game.n_agents).unsqueeze(0), ja]  # [S, A, N]
     joint = pa.prod(-1)  # [S, A]
-    r_pi = (joint * game.reward_table).sum(-1)
-    p_pi = torch.einsum("sa,sat->st", joint, game.transition)
+    r_pi = (joint * game.reward_table.to(probs.dtype)).sum(-1)
+    p_pi = torch.einsum("sa,sat->st", joint, game.transition.to(probs.dtype))
     eye = torch.eye(game.n_states, dtype=probs.dtype)
-    v = torch.linalg.solve(eye - gamma * p_pi.to(probs.dtype), r_pi.to(probs.dtype))
+    v = torch.linalg.solve(eye - gamma * p_pi, r_pi)
     return v[game.initial_state]

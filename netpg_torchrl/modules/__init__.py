@@ -9,19 +9,24 @@ from netpg_torchrl.modules.beliefs import (
     true_parameters,
 )
 from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead, sample_categorical
+from netpg_torchrl.modules.coupled_gaussian import CoupledGaussianHead
 from netpg_torchrl.modules.features import InventoryLinearFeatures, MLPFeatures, stack_module_params
+from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
 from netpg_torchrl.modules.mellowmax import mellowmax, mellowmax_others
 from netpg_torchrl.modules.policy import CoupledPolicy
 
 __all__ = [
     "BeliefInit",
     "CoupledCategoricalHead",
+    "CoupledGaussianHead",
     "CoupledPolicy",
     "InventoryLinearFeatures",
     "MLPFeatures",
     "diagonal_mask",
+    "find_agent_group",
     "grad_to_diagonal",
     "make_belief_copies",
+    "make_coupled_policy",
     "mellowmax",
     "mellowmax_others",
     "paper_parameters",

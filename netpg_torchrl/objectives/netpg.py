@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -77,6 +78,21 @@ class NetPGLoss(LossModule):
         policy: a :class:`~netpg_torchrl.modules.CoupledPolicy`.
         estimator: ``"q"``, ``"advantage"`` or ``"td"``.
         gamma: discount factor in ``(0, 1)``.
+        subtract_baseline: also subtract ``stopgrad(b_i(s_T1))`` read from the
+            ``baseline`` key (``[*R, N, 1]``), e.g. written by
+            :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline`. Lemma ``lem_pg_def``
+            allows any action-independent ``b_i``; the caller must make sure ``b``
+            was computed without this batch's ``a_T1`` (the learned baseline is
+            evaluated before it is fitted on the batch).
+        group: the agent group of the input keys (``"agents"`` by default; e.g.
+            ``"agent"`` for PettingZoo's ``agent_0..`` names). Shortcut for
+            ``set_keys`` on every ``("agents", ...)`` key.
+
+    Several samples per run: when the input has batch ``[*R, *M]`` with extra dims
+    ``M`` after the policy's replication dims ``R`` (env batch ``[*R, *M, L]``), the
+    ``M`` independent two-horizon samples of a run are *averaged*: the run's
+    gradient is the mean of ``|M|`` unbiased estimates, and the diagnostics are
+    averaged over ``M`` too. With batch ``[*R]`` nothing changes.
 
     Input keys (``_AcceptedKeys``; see :class:`~netpg_torchrl.collectors.TwoHorizonCollector`)
     and output entries: ``loss_netpg`` (scalar) and detached diagnostics
@@ -95,6 +111,7 @@ class NetPGLoss(LossModule):
             reward_T1: ``r_i(s_T1, a_T1)`` (TD).
             next_value: ``hat V_i(s_{T1+1})`` (TD).
             valid: False where no state was reached at ``T1``.
+            baseline: ``b_i(s_T1)`` (only with ``subtract_baseline=True``), ``[*R, N, 1]``.
         """
 
         action: NestedKey = ("agents", "action")
@@ -103,6 +120,7 @@ class NetPGLoss(LossModule):
         reward_T1: NestedKey = ("agents", "reward_T1")
         next_value: NestedKey = ("agents", "next_value")
         valid: NestedKey = "valid"
+        baseline: NestedKey = ("agents", "baseline")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -114,6 +132,8 @@ class NetPGLoss(LossModule):
         estimator: Estimator = "advantage",
         gamma: float,
         unbiased_scale: bool = True,
+        subtract_baseline: bool = False,
+        group: str | None = None,
     ):
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
@@ -122,6 +142,16 @@ class NetPGLoss(LossModule):
         self.estimator = estimator
         self.gamma = check_gamma(gamma)
         self.scale = 1.0 / (1.0 - self.gamma) if unbiased_scale else 1.0
+        self.subtract_baseline = bool(subtract_baseline)
+        if group is not None:
+            defaults = self._AcceptedKeys()
+            self.set_keys(
+                **{
+                    name: (group, *value[1:])
+                    for name, value in vars(defaults).items()
+                    if isinstance(value, tuple) and value[0] == "agents"
+                }
+            )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -139,6 +169,8 @@ class NetPGLoss(LossModule):
             next_value=tensordict.get(keys.next_value, None),
             gamma=self.gamma,
         ).detach()
+        if self.subtract_baseline:
+            r_hat = r_hat - _get(tensordict, keys.baseline).detach()
         r_hat = r_hat.squeeze(-1) if r_hat.ndim > 1 and r_hat.shape[-1] == 1 else r_hat
         score = self.policy.holder_log_prob_sum(tensordict)  # [*R, N_h]
         valid = tensordict.get(keys.valid, None)
@@ -148,11 +180,19 @@ class NetPGLoss(LossModule):
         loss = -(weight * score).sum()
         q = _get(tensordict, keys.q_value).detach()
         q = q.squeeze(-1) if q.ndim > 1 and q.shape[-1] == 1 else q
+        reward_estimate, return_estimate = q.mean(-1), r_hat.mean(-1)
+        copies = getattr(self.policy, "copies", None)
+        n_rep = copies.batch_dims - 2 if copies is not None else tensordict.batch_dims
+        sample_dims = tuple(range(n_rep, tensordict.batch_dims))
+        if sample_dims:  # several samples per run: average them (see the class docstring)
+            loss = loss / math.prod(tensordict.batch_size[n_rep:])
+            reward_estimate = reward_estimate.mean(sample_dims)
+            return_estimate = return_estimate.mean(sample_dims)
         return TensorDict(
             {
                 "loss_netpg": loss,
-                "reward_estimate": q.mean(-1),
-                "return_estimate": r_hat.mean(-1),
+                "reward_estimate": reward_estimate,
+                "return_estimate": return_estimate,
             },
             batch_size=[],
         )

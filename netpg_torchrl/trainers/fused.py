@@ -318,7 +318,8 @@ class FusedNewsvendorNetPG:
         # independent learners keep no beliefs: their belief error is reported as 0
         berr = torch.where(self.coupled[idx], berr.to(self.dtype), 0.0)
         gnorm = grad.pow(2).sum((1, 2)).sqrt().mean(0)
-        record(it, idx, self.acc[0, idx], self._estimate(idx), gnorm, berr, alpha)
+        env_steps = (self.L * self.t[idx]).to(self.dtype)  # lane-steps this run's iteration took
+        record(it, idx, self.acc[0, idx], self._estimate(idx), gnorm, berr, alpha, env_steps)
         self.it[idx] = it + 1
 
     def set_parameters(self, theta: torch.Tensor) -> None:
@@ -339,26 +340,19 @@ class FusedNewsvendorNetPG:
 
         Returns a TensorDict with batch ``[n_iterations, n_configs, R]`` and the
         metrics of :data:`netpg_torchrl.trainers.METRICS` (``reward``,
-        ``return_estimate``, ``grad_norm``, ``belief_error``, ``alpha``).
+        ``return_estimate``, ``grad_norm``, ``belief_error``, ``alpha``, ``env_steps``:
+        the lane-steps stepped for the run while that iteration's episode was open).
         """
         if n_iterations < 1:
             raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
         T, B = int(n_iterations), self.B
-        out = {
-            k: torch.zeros(T, B, dtype=torch.float64)
-            for k in ("reward", "return_estimate", "grad_norm", "belief_error", "alpha")
-        }
+        names = ("reward", "return_estimate", "grad_norm", "belief_error", "alpha", "env_steps")
+        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in names}
         target = self.it + T
 
-        def record(it, idx, q, r_hat, gnorm, berr, alpha):
+        def record(it, idx, *values):
             row = it - (target[idx] - T)
-            for key, val in (
-                ("reward", q),
-                ("return_estimate", r_hat),
-                ("grad_norm", gnorm),
-                ("belief_error", berr),
-                ("alpha", alpha),
-            ):
+            for key, val in zip(names, values):
                 out[key][row, idx] = val.to(torch.float64)
 
         bar = None

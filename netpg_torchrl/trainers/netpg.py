@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import copy
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -39,6 +41,30 @@ def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
     return total.sqrt()
 
 
+def _module_state(module) -> dict[str, Any] | None:
+    """State of a stateful collector ``postproc`` (e.g. a learned baseline and its optimizer)."""
+    if not isinstance(module, torch.nn.Module):
+        return None
+    out = {"module": {k: v.detach().clone() for k, v in module.state_dict().items()}}
+    opt = getattr(module, "optimizer", None)
+    if isinstance(opt, torch.optim.Optimizer):
+        out["optimizer"] = copy.deepcopy(opt.state_dict())
+    return out
+
+
+def _load_module_state(module, state: Mapping[str, Any] | None) -> None:
+    if state is None or not isinstance(module, torch.nn.Module):
+        if (state is None) != (not isinstance(module, torch.nn.Module)):
+            raise ValueError(
+                "trainer state and trainer disagree on the collector's postproc module."
+            )
+        return
+    module.load_state_dict(state["module"])
+    opt = getattr(module, "optimizer", None)
+    if "optimizer" in state and isinstance(opt, torch.optim.Optimizer):
+        opt.load_state_dict(state["optimizer"])
+
+
 class NetPGTrainer:
     """collect -> loss -> step -> consensus, vectorised over replications.
 
@@ -55,6 +81,10 @@ class NetPGTrainer:
             for independent learners that keep no beliefs.
         alpha0: initial step size ``alpha_0 > 0``.
         beta: decay exponent (``alpha_t = alpha_0 / t^beta``, Assumption ``as_step``).
+        guard: optional hook ``guard(trainer, metrics)`` called at the end of every
+            :meth:`step`, after consensus (the copies still hold this iteration's
+            ``.grad``); e.g. :class:`~netpg_torchrl.trainers.guards.FiniteGuard`,
+            which raises on NaN/inf. Also settable as the attribute ``guard``.
     """
 
     def __init__(
@@ -65,6 +95,7 @@ class NetPGTrainer:
         consensus=None,
         alpha0: float,
         beta: float = 0.5,
+        guard: Callable[[NetPGTrainer, TensorDict], None] | None = None,
     ):
         if not alpha0 > 0:
             raise ValueError(f"alpha0={alpha0} must be positive.")
@@ -75,10 +106,87 @@ class NetPGTrainer:
         self.optimizer = torch.optim.SGD(self.copies.parameters(), lr=float(alpha0))
         self.scheduler = PolynomialDecay(self.optimizer, beta=beta)
         self.iteration = 0
+        self.guard = guard
 
     @property
     def policy(self):
         return self.loss.policy
+
+    def generators(self) -> dict[str, torch.Generator]:
+        """The random streams that still run after construction, by name.
+
+        ``policy`` (actions), ``collector`` (horizons ``T1``, ``T2``), ``env`` (its
+        ``rng``) and ``graph`` (random topologies); absent ones are left out.
+        """
+        found = {
+            "policy": getattr(self.policy, "generator", None),
+            "collector": getattr(self.collector, "generator", None),
+            "env": getattr(getattr(self.collector, "env", None), "rng", None),
+            "graph": getattr(getattr(self.consensus, "graph", None), "generator", None),
+        }
+        return {k: g for k, g in found.items() if isinstance(g, torch.Generator)}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything :meth:`step` depends on, as plain tensors and numbers.
+
+        The parameter copies (true parameters and beliefs), optimizer and scheduler
+        state, the iteration count (which is also the consensus step), the
+        consensus buffers, the states of all :meth:`generators`, and a stateful
+        collector ``postproc`` module (a learned baseline and its optimizer): a trainer built
+        with the same arguments and given this via :meth:`load_state_dict` continues
+        bit-identically. Loadable with ``torch.load(..., weights_only=True)``.
+        """
+        return {
+            "iteration": self.iteration,
+            "copies": {k: v.detach().clone() for k, v in self.copies.state_dict().items()},
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "scheduler": copy.deepcopy(self.scheduler.state_dict()),
+            "consensus": None if self.consensus is None else dict(self.consensus.state_dict()),
+            "rng": {k: g.get_state() for k, g in self.generators().items()},
+            "postproc": _module_state(getattr(self.collector, "postproc", None)),
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        """Restore a :meth:`state_dict` in place (the optimizer keeps its parameters)."""
+        need = ("iteration", "copies", "optimizer", "scheduler", "consensus", "rng")
+        missing = [k for k in need if k not in state]
+        if missing:
+            raise KeyError(f"trainer state is missing {missing}; expected the keys {list(need)}.")
+        own = self.copies.state_dict()
+        saved = state["copies"]
+        if set(saved) != set(own):
+            raise ValueError(
+                f"trainer state has parameter copies {sorted(saved)}, this trainer has "
+                f"{sorted(own)}: it was saved from a different policy."
+            )
+        for k, v in own.items():
+            if tuple(saved[k].shape) != tuple(v.shape):
+                raise ValueError(
+                    f"trainer state copies[{k!r}] has shape {tuple(saved[k].shape)}, this "
+                    f"trainer's is {tuple(v.shape)} ([R, N, N, *P]): it was saved with other "
+                    "n_replications / n_agents."
+                )
+        if (state["consensus"] is None) != (self.consensus is None):
+            raise ValueError(
+                "trainer state and trainer disagree on consensus (coupled vs independent policy)."
+            )
+        gens = self.generators()
+        if set(state["rng"]) != set(gens):
+            raise ValueError(
+                f"trainer state has random streams {sorted(state['rng'])}, this trainer has "
+                f"{sorted(gens)}."
+            )
+        with torch.no_grad():
+            for k, v in own.items():
+                v.copy_(saved[k])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if self.consensus is not None:
+            self.consensus.load_state_dict(state["consensus"])
+        for k, g in gens.items():
+            g.set_state(state["rng"][k])
+        _load_module_state(getattr(self.collector, "postproc", None), state.get("postproc"))
+        self.iteration = int(state["iteration"])
 
     def step(self) -> TensorDict:
         """Runs one iteration and returns its metrics (batch ``[*R]``)."""
@@ -96,7 +204,7 @@ class NetPGTrainer:
         rep = self.copies.batch_size[:-2]
         with torch.no_grad():
             err = belief_error(self.copies) if self.consensus is not None else torch.zeros(rep)
-        return TensorDict(
+        metrics = TensorDict(
             {
                 "reward": out["reward_estimate"].detach(),
                 "return_estimate": out["return_estimate"].detach(),
@@ -107,6 +215,9 @@ class NetPGTrainer:
             },
             batch_size=rep,
         )
+        if self.guard is not None:
+            self.guard(self, metrics)
+        return metrics
 
     def train(
         self,

@@ -39,7 +39,7 @@ def make_newsvendor_netpg(
     period: int = 5,
     weights: str = "equal",
     gamma: float = 0.95,
-    alpha0: float = 1.0,
+    alpha0: float = 0.1,
     beta: float = 0.5,
     init_std: float = 0.3,
     belief_init: BeliefInit = "independent",

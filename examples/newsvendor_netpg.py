@@ -1,0 +1,48 @@
+"""Networked policy gradient play on the newsvendor game (the seed paper's Section V).
+
+The paper's setup -- N = 5 agents, gamma = 0.95, theta ~ N(0, 0.3^2), an undirected
+time-varying star (its edges dealt over 5 iterations), the advantage estimator
+(eq. ``eq_r_info_1``), coupled mellowmax policies and alpha_t = alpha_0 / sqrt(t) --
+with R replications run as one batch. The defaults (20 replications x 300
+iterations) take about a minute and a half on a 2-core CPU; the paper's figure
+uses ``--replications 100 --iterations 2000``.
+
+    python examples/newsvendor_netpg.py                      # W&B offline + CSV
+    python examples/newsvendor_netpg.py --estimator td --policy independent
+    python examples/newsvendor_netpg.py --config sweep.yaml --seed 3
+    python examples/newsvendor_netpg.py --resume --output-dir runs/...   # after Ctrl-C
+
+Writes into ``--output-dir`` (default ``runs/<exp_name>``): ``config.yaml/json``,
+``metrics.csv`` (per iteration: replication mean and 95% band of every metric),
+``metrics_replications.csv``, ``metrics.pt``, ``metrics.png`` (reward, gradient
+norm and belief error; EMA smoothing with rate 0.05 as in the paper, 95% bands
+over replications), ``checkpoint.pt`` and the offline W&B run (``wandb sync`` it).
+Ctrl-C / SIGTERM saves a checkpoint and exits with 128 + signal; ``--resume``
+continues bit-identically. All logic lives in ``netpg_torchrl.trainers.run``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import torch
+
+from netpg_torchrl.trainers.config import parse_args
+from netpg_torchrl.trainers.run import run_experiment
+
+#: Smaller than the paper's 100 x 2000 so that the example runs in minutes on a laptop CPU.
+EXAMPLE_DEFAULTS = {"n_replications": 20, "n_iterations": 300}
+
+
+def main(argv: list[str] | None = None) -> int:
+    # One intra-op thread: the tensors are tiny, and thread hand-offs cost more than
+    # they save (measured 10-20x faster than 2 threads on a 2-core machine).
+    torch.set_num_threads(1)
+    cfg = parse_args(argv, defaults=EXAMPLE_DEFAULTS, description=__doc__.split("\n\n")[0])
+    result = run_experiment(cfg)
+    print(result.report())
+    return result.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""Networked policy gradient play on PettingZoo parallel envs through TorchRL's wrapper.
+
+Two envs, both wrapped by ``torchrl.envs.PettingZooWrapper`` (batch ``[]``, agent
+group ``"agent"`` for the ``agent_0..`` names) and stacked ``R * M`` times in a
+``SerialEnv`` by the drop-in builder:
+
+* ``newsvendor``: the paper's game as a PettingZoo env
+  (:class:`~netpg_torchrl.envs.NewsvendorParallelEnv`, identical rewards,
+  ``Discrete(N)`` actions), truncated at ``--horizon`` steps;
+* ``simple_spread``: MPE's cooperative navigation (``mpe2.simple_spread_v4``,
+  ``local_ratio=0.5``: half the shared landmark-coverage reward, half each agent's
+  own collision penalty; collisions are pairwise-symmetric, so the stage game has a
+  potential), ``Discrete(5)`` actions, ``max_cycles = --horizon``.
+
+Neither can be reset to a saved state, so the builder uses the learned-baseline
+estimator and prints why. The uniform random policy, the initial policies and the
+trained ones are evaluated with the same Monte Carlo budget (same env factory,
+horizon, episodes, seed) and the discounted team returns are printed.
+
+    python examples/pettingzoo_netpg.py                      # newsvendor, ~2 min on one thread
+    python examples/pettingzoo_netpg.py --env simple_spread  # ~4-5 min
+
+Measured (one seed, 4 runs): the newsvendor's trained policies beat the random one;
+on simple_spread 60 iterations (7680 two-horizon samples) do *not* improve on
+random -- the paper's estimator uses one ``(s_T1, a_T1)`` per trajectory, far
+fewer gradient samples per env step than PPO-style methods; it runs, it does not
+learn in this budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import torch
+from torchrl.envs import PettingZooWrapper
+
+from netpg_torchrl.envs import NewsvendorParallelEnv
+from netpg_torchrl.trainers.dropin import evaluate_runs, make_dropin_netpg
+
+# Per env: agents, episode length, discount, samples M per run and iteration, step
+# size alpha0 (plain SGD on the surrogate, decayed as alpha0 / sqrt(t)), iterations.
+DEFAULTS = {
+    "newsvendor": dict(n_agents=3, horizon=25, gamma=0.9, samples=8, alpha0=0.1, iterations=60),
+    "simple_spread": dict(n_agents=3, horizon=15, gamma=0.8, samples=16, alpha0=0.1, iterations=60),
+}
+
+
+def make_env_fn(name: str, n_agents: int, horizon: int):
+    def env_fn(*, n_envs: int, seed: int) -> PettingZooWrapper:
+        if name == "newsvendor":
+            pz = NewsvendorParallelEnv(n_agents=n_agents, max_steps=horizon)
+        else:
+            from mpe2 import simple_spread_v4
+
+            pz = simple_spread_v4.parallel_env(N=n_agents, max_cycles=horizon, local_ratio=0.5)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+            return PettingZooWrapper(pz, seed=seed)
+
+    return env_fn
+
+
+def run(name: str, args) -> None:
+    cfg = dict(DEFAULTS[name])
+    cfg.update({k: v for k, v in vars(args).items() if k in cfg and v is not None})
+    iterations, alpha0, horizon, gamma = (
+        cfg[k] for k in ("iterations", "alpha0", "horizon", "gamma")
+    )
+    env_fn = make_env_fn(name, cfg["n_agents"], horizon)
+    print(f"\n=== {name}: {cfg}")
+    trainer = make_dropin_netpg(
+        env_fn,
+        n_replications=args.replications,
+        samples_per_run=cfg["samples"],
+        gamma=gamma,
+        alpha0=alpha0,
+        seed=args.seed,
+    )
+
+    def evaluate(policy):
+        return evaluate_runs(
+            env_fn,
+            policy,
+            n_replications=args.replications,
+            episodes_per_run=args.eval_episodes,
+            horizon=horizon,
+            gamma=gamma,
+            seed=10_000 + args.seed,
+        )
+
+    random_value, initial = evaluate(None), evaluate(trainer.policy)
+    start = time.perf_counter()
+
+    def log(it: int, m) -> None:
+        if it % 10 == 0 or it == iterations:
+            print(
+                f"it {it:4d}  reward {m['reward'].mean():+.4f}  grad_norm {m['grad_norm'].mean():8.3f}"
+                f"  belief_error {m['belief_error'].mean():.4f}  {time.perf_counter() - start:.0f}s",
+                flush=True,
+            )
+
+    trainer.train(iterations, callback=log)
+    train_s = time.perf_counter() - start
+    trained = evaluate(trainer.policy)
+    trainer.collector.shutdown()
+    n = args.replications * args.eval_episodes
+    print(
+        f"discounted team return (gamma={gamma}) over {horizon} steps, {n} episodes each (mean ± s.e.):"
+    )
+    for label, v in (("random", random_value), ("initial", initial), ("trained", trained)):
+        print(f"  {label:8s} {v.pooled.mean:+.4f} ± {v.pooled.std_error:.4f}")
+    print(f"  trained per run: {[round(x, 4) for x in trained.per_run.tolist()]}")
+    print(f"training: {iterations} iterations in {train_s:.0f}s")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--env", default="newsvendor", choices=["all", *DEFAULTS])
+    p.add_argument("--horizon", type=int, default=None, help="episode length (default: per env)")
+    p.add_argument("--replications", type=int, default=4, help="independent runs R")
+    p.add_argument("--samples", type=int, default=None, help="two-horizon samples M per run")
+    p.add_argument("--iterations", type=int, default=None, help="default: per env")
+    p.add_argument("--alpha0", type=float, default=None, help="default: per env")
+    p.add_argument("--gamma", type=float, default=None, help="default: per env")
+    p.add_argument("--eval-episodes", type=int, default=16, help="episodes per run for evaluation")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    for name in DEFAULTS if args.env == "all" else [args.env]:
+        run(name, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,108 @@
+"""Networked policy gradient play on a VMAS scenario with continuous actions.
+
+VMAS envs cannot be reset to a saved state, so the drop-in builder picks the
+``learned_baseline`` estimator (``hat Q - b(s_T1)``) and says why. The policy is a
+coupled, tanh-squashed Gaussian over an MLP of each agent's observation, built from
+the env's specs. Default: ``navigation`` with 2 agents, collisions off, the shared
+distance-shaping reward, 25-step episodes.
+
+The script evaluates the uniform random policy, the initial policies and the
+trained ones with the same Monte Carlo budget (``evaluate_team_value``: same env
+factory, horizon, episodes and seed) and prints the discounted team returns.
+
+    python examples/vmas_netpg.py                     # ~3 min on one CPU thread
+    python examples/vmas_netpg.py --iterations 20     # smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+from torchrl.envs import VmasEnv
+
+from netpg_torchrl.trainers.dropin import evaluate_runs, make_dropin_netpg
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--scenario", default="navigation")
+    p.add_argument("--n-agents", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=25, help="episode length")
+    p.add_argument("--replications", type=int, default=4, help="independent runs R")
+    p.add_argument(
+        "--samples-per-run", type=int, default=32, help="two-horizon samples M per iteration"
+    )
+    p.add_argument("--iterations", type=int, default=150)
+    p.add_argument("--alpha0", type=float, default=0.1)
+    p.add_argument("--gamma", type=float, default=0.9)
+    p.add_argument("--estimator", default="auto", choices=["auto", "q", "learned_baseline"])
+    p.add_argument("--independent", action="store_true", help="independent policies (no beliefs)")
+    p.add_argument("--eval-episodes", type=int, default=64, help="episodes per run for evaluation")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+
+    extra = {"collisions": False} if args.scenario == "navigation" else {}
+
+    def env_fn(*, n_envs: int, seed: int) -> VmasEnv:
+        return VmasEnv(
+            args.scenario,
+            num_envs=n_envs,
+            continuous_actions=True,
+            max_steps=args.max_steps,
+            n_agents=args.n_agents,
+            seed=seed,
+            **extra,
+        )
+
+    trainer = make_dropin_netpg(
+        env_fn,
+        n_replications=args.replications,
+        samples_per_run=args.samples_per_run,
+        estimator=None if args.estimator == "auto" else args.estimator,
+        gamma=args.gamma,
+        alpha0=args.alpha0,
+        coupled=not args.independent,
+        seed=args.seed,
+    )
+
+    def evaluate(policy):
+        return evaluate_runs(
+            env_fn,
+            policy,
+            n_replications=args.replications,
+            episodes_per_run=args.eval_episodes,
+            horizon=args.max_steps,
+            gamma=args.gamma,
+            seed=10_000 + args.seed,
+        )
+
+    random_value = evaluate(None)
+    initial = evaluate(trainer.policy)
+    start = time.perf_counter()
+
+    def log(it: int, m) -> None:
+        if it % 25 == 0 or it == args.iterations:
+            print(
+                f"it {it:4d}  reward {m['reward'].mean():+.4f}  grad_norm {m['grad_norm'].mean():.3f}"
+                f"  belief_error {m['belief_error'].mean():.4f}  {time.perf_counter() - start:.0f}s",
+                flush=True,
+            )
+
+    trainer.train(args.iterations, callback=log)
+    train_s = time.perf_counter() - start
+    trained = evaluate(trainer.policy)
+    trainer.collector.shutdown()
+
+    n = args.replications * args.eval_episodes
+    print(f"\ndiscounted team return over {args.max_steps} steps, {n} episodes each (mean ± s.e.):")
+    for name, v in (("random", random_value), ("initial", initial), ("trained", trained)):
+        print(f"  {name:8s} {v.pooled.mean:+.4f} ± {v.pooled.std_error:.4f}")
+    print(f"  trained per run: {[round(x, 4) for x in trained.per_run.tolist()]}")
+    print(f"training: {args.iterations} iterations in {train_s:.0f}s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,369 @@
+"""NetPG as a drop-in for a TorchRL multi-agent env: one call from ``env_fn`` to a trainer.
+
+:func:`make_dropin_netpg` builds, from an env factory ``env_fn(n_envs=..., seed=...)``
+(the convention of :func:`~netpg_torchrl.baselines.evaluation.evaluate_team_value`,
+so the same factory serves training and evaluation):
+
+1. the env with batch ``[R, L]`` (``[R, M, L]`` with ``M = samples_per_run > 1``):
+   ``R`` independent runs, ``L`` rollout lanes of the estimator. A factory that
+   returns a flat ``[B]`` batch (VMAS) is reshaped with TorchRL's
+   ``BatchSizeTransform``; an unbatched one (PettingZoo, batch ``[]``) is stacked
+   with ``SerialEnv`` first (``SerialEnv`` beat ``ParallelEnv`` on 2 cores for
+   these small Python envs; ``batched="parallel"`` switches);
+2. the coupled policy from the env's specs (:func:`~netpg_torchrl.modules.make_coupled_policy`);
+3. the two-horizon collector, :class:`~netpg_torchrl.objectives.NetPGLoss` and, for
+   envs that cannot be reset to a state, a
+   :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline`;
+4. the consensus transform and :class:`~netpg_torchrl.trainers.NetPGTrainer`.
+
+Estimators (``estimator=``):
+
+* ``"advantage"`` / ``"td"``: the paper's value rollouts from ``s_T1``; need an env
+  with reset-to-state (``_supports_set_state`` and ``state_keys``), built by the
+  factory with the final batch shape (pass ``batch_size=`` to factories that accept
+  it: a reshaping ``TransformedEnv`` does not forward reset-to-state);
+* ``"q"``: ``hat R = hat Q`` (eq. ``eq_r_info``), no restore needed;
+* ``"learned_baseline"``: ``hat R = hat Q - b(s_T1)`` with a fitted state-value
+  baseline, no restore needed.
+
+``estimator=None`` picks ``"advantage"`` when the env can be reset to a state and
+``"learned_baseline"`` otherwise, and prints the choice and the reason.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from torchrl.envs import BatchSizeTransform, EnvBase, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import ExplorationType
+
+from netpg_torchrl.baselines.evaluation import TeamValueEstimate, evaluate_team_value
+from netpg_torchrl.collectors.two_horizon import TwoHorizonCollector, lanes_for
+from netpg_torchrl.graphs import graph_from_name
+from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
+from netpg_torchrl.modules.policy import CoupledPolicy
+from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
+from netpg_torchrl.objectives.netpg import NetPGLoss
+from netpg_torchrl.trainers.netpg import NetPGTrainer
+from netpg_torchrl.trainers.newsvendor import seed_streams
+from netpg_torchrl.transforms.consensus import ConsensusTransform
+
+__all__ = [
+    "DropinEstimator",
+    "choose_estimator",
+    "evaluate_runs",
+    "make_batched_env",
+    "make_dropin_netpg",
+    "supports_reset_to_state",
+]
+
+DropinEstimator = Literal["q", "advantage", "td", "learned_baseline"]
+DROPIN_ESTIMATORS: tuple[str, ...] = ("q", "advantage", "td", "learned_baseline")
+EnvFn = Callable[..., EnvBase]
+
+
+def supports_reset_to_state(env: EnvBase) -> bool:
+    """Whether ``env.reset(td, set_state=True)`` restores a saved state named by ``env.state_keys``."""
+    return bool(getattr(env, "_supports_set_state", False)) and bool(
+        getattr(env, "state_keys", None)
+    )
+
+
+def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> tuple[str, str]:
+    """``(estimator, reason)`` for ``env``; raises if a requested one cannot run on it."""
+    restorable = supports_reset_to_state(env)
+    name = type(getattr(env, "base_env", env)).__name__
+    if estimator is None:
+        if restorable:
+            return "advantage", (
+                f"{name} can be reset to a saved state, so the paper's advantage estimator "
+                "(eq. eq_r_info_1: hat Q - hat V from a value rollout restarted at s_T1) is available"
+            )
+        return "learned_baseline", (
+            f"{name} cannot be reset to a saved state (no value rollouts from s_T1 for the "
+            "advantage/TD estimators); using hat Q - b(s_T1) with a learned state-value "
+            "baseline: unbiased by Lemma lem_pg_def (b is evaluated before it is fitted on the "
+            "batch) and lower-variance than plain 'q' once b tracks V"
+        )
+    if estimator not in DROPIN_ESTIMATORS:
+        raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
+    if estimator in ("advantage", "td") and not restorable:
+        hint = ""
+        base = getattr(env, "base_env", None)
+        if base is not None and supports_reset_to_state(base):
+            hint = (
+                f" Its base env {type(base).__name__} can, but the reshaping TransformedEnv does "
+                "not forward reset-to-state: let env_fn accept batch_size= and build it directly."
+            )
+        raise ValueError(
+            f"estimator={estimator!r} needs value rollouts from a saved state, but {name} cannot be "
+            "reset to one (_supports_set_state / state_keys). Use estimator='learned_baseline' or "
+            f"'q'.{hint}"
+        )
+    return estimator, "requested"
+
+
+class ReshapeBatch(BatchSizeTransform):
+    """``BatchSizeTransform`` that also reshapes the input of (partial) resets.
+
+    The stock transform reshapes outputs and step inputs only, so a partial reset's
+    ``"_reset"`` mask would reach the base env with the new shape; setting
+    ``enable_inv_on_reset`` runs its inverse (a reshape to the base batch) on resets too.
+    """
+
+    enable_inv_on_reset = True
+
+    def __init__(self, batch_shape: tuple[int, ...]):
+        super().__init__(reshape_fn=_Reshape(batch_shape))
+
+
+class _Reshape:
+    """``BatchSizeTransform`` reshape function (a class, so that it pickles)."""
+
+    def __init__(self, shape: tuple[int, ...]):
+        self.shape = tuple(shape)
+
+    def __call__(self, data):
+        return data.reshape(*self.shape)
+
+    def __repr__(self) -> str:
+        return f"reshape{self.shape}"
+
+
+def _call_factory(env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int) -> EnvBase:
+    params = inspect.signature(env_fn).parameters
+    if "batch_size" in params:
+        return env_fn(batch_size=batch_shape, seed=seed)
+    return env_fn(n_envs=math.prod(batch_shape), seed=seed)
+
+
+def make_batched_env(
+    env_fn: EnvFn,
+    batch_shape: tuple[int, ...],
+    *,
+    seed: int = 0,
+    batched: Literal["serial", "parallel"] = "serial",
+) -> EnvBase:
+    """An env with batch ``batch_shape`` from ``env_fn``.
+
+    ``env_fn(batch_size=batch_shape, seed=...)`` if the factory takes ``batch_size``,
+    else ``env_fn(n_envs=prod(batch_shape), seed=...)``. A flat ``[B]`` result is
+    reshaped (``BatchSizeTransform``); an unbatched ``[]`` one is rebuilt ``B`` times
+    with seeds ``seed, seed + 1, ...`` inside a ``SerialEnv`` (or ``ParallelEnv``).
+    """
+    shape = tuple(int(s) for s in batch_shape)
+    total = math.prod(shape)
+    env = _call_factory(env_fn, shape, seed)
+    bs = tuple(env.batch_size)
+    if bs == shape:
+        return env
+    if bs == ():
+        env.close()
+        if batched not in ("serial", "parallel"):
+            raise ValueError(f"batched={batched!r} must be 'serial' or 'parallel'.")
+        cls = SerialEnv if batched == "serial" else ParallelEnv
+        kwargs = [{"n_envs": 1, "seed": seed + k} for k in range(total)]
+        env = cls(total, env_fn, create_env_kwargs=kwargs)
+        bs = (total,)
+    if bs == (total,):
+        if len(shape) == 1:
+            return env
+        return TransformedEnv(env, ReshapeBatch(shape))
+    raise ValueError(
+        f"env_fn returned an env with batch_size {bs}; expected [], [{total}] or {list(shape)} "
+        f"(asked for n_envs={total})."
+    )
+
+
+def _reward_key(env: EnvBase, group: str):
+    keys = env.reward_keys
+    if (group, "reward") in keys:
+        return (group, "reward")
+    if len(keys) == 1:
+        return keys[0]
+    raise ValueError(f"cannot tell the agents' reward among {keys}; pass reward_key=.")
+
+
+def make_dropin_netpg(
+    env_fn: EnvFn,
+    *,
+    n_replications: int,
+    samples_per_run: int = 1,
+    estimator: DropinEstimator | None = None,
+    gamma: float = 0.9,
+    alpha0: float = 0.1,
+    beta: float = 0.5,
+    coupled: bool = True,
+    group: str | None = None,
+    topology: str = "tv_star",
+    period: int = 5,
+    weights: str = "equal",
+    seed: int = 0,
+    batched: Literal["serial", "parallel"] = "serial",
+    policy_kwargs: dict[str, Any] | None = None,
+    baseline_kwargs: dict[str, Any] | None = None,
+    baseline_warmup: int = 1,
+    unbiased_scale: bool = True,
+    verbose: bool = True,
+) -> NetPGTrainer:
+    """The NetPG pipeline on ``env_fn``'s env, ``n_replications`` independent runs in one batch.
+
+    Args:
+        env_fn: ``env_fn(n_envs=..., seed=...) -> EnvBase`` (or with ``batch_size=``),
+            see :func:`make_batched_env`.
+        n_replications: ``R`` independent runs.
+        samples_per_run: ``M`` two-horizon samples per run and iteration, averaged
+            by the loss (``1`` is the paper's Algorithm ``alg_est_PG``).
+        estimator: see the module docstring; ``None`` picks one and prints why.
+        gamma, alpha0, beta: discount and step sizes ``alpha_t = alpha0 / t^beta``.
+        coupled: ``False`` for independent policies (no beliefs, no consensus).
+        group: the agent group (default: the env's only one).
+        topology, period, weights: the communication graph and consensus weights.
+        seed: derives every random stream (init and beliefs, actions, horizons, baseline
+            init) and seeds the env(s) (sub-env k of a stacked env gets seed + k).
+        batched: how to stack an unbatched env.
+        policy_kwargs: forwarded to :func:`~netpg_torchrl.modules.make_coupled_policy`
+            (``num_cells``, ``init_std``, ``belief_init``, ...).
+        baseline_kwargs: forwarded to :class:`LearnedBaseline` (``lr``, ``num_cells``, ...).
+        baseline_warmup: batches collected only to fit the learned baseline before
+            training (no policy step), so that the first updates already subtract
+            the return's mean instead of ``b = 0``. Data from earlier batches, so the
+            estimator stays unbiased; each costs one iteration's env steps.
+        verbose: print the estimator choice.
+
+    Returns:
+        a :class:`NetPGTrainer`; ``trainer.collector.env`` is the batched env,
+        ``trainer.policy`` the coupled policy, ``trainer.collector.postproc`` the
+        learned baseline (or ``None``), and ``trainer.estimator`` / ``.estimator_reason``
+        record the choice.
+    """
+    if n_replications < 1 or samples_per_run < 1:
+        raise ValueError(
+            f"n_replications={n_replications} and samples_per_run={samples_per_run} must be >= 1."
+        )
+    streams = seed_streams(seed, ("init", "actions", "horizons", "baseline"))
+    runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
+    if estimator is not None and estimator not in DROPIN_ESTIMATORS:
+        raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
+    if estimator is None:
+        env = make_batched_env(env_fn, (*runs, 1), seed=seed, batched=batched)
+        chosen, reason = choose_estimator(env)
+        if chosen == "advantage":  # rebuild with the value-rollout lane
+            env.close()
+            env = make_batched_env(env_fn, (*runs, lanes_for(chosen)), seed=seed)
+    else:
+        lanes = lanes_for(_collector_estimator(estimator))
+        env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)
+        chosen, reason = choose_estimator(env, estimator)
+    if verbose:
+        print(f"[netpg] estimator={chosen!r}: {reason}.")
+
+    group = find_agent_group(env, group)
+    policy = make_coupled_policy(
+        env,
+        n_replications=n_replications,
+        group=group,
+        coupled=coupled,
+        init_generator=streams["init"],
+        generator=streams["actions"],
+        **(policy_kwargs or {}),
+    )
+    baseline = None
+    if chosen == "learned_baseline":
+        obs_spec = env.observation_spec[policy.observation_key]
+        baseline = LearnedBaseline(
+            n_replications=n_replications,
+            n_agents=policy.head.n_agents,
+            obs_dim=int(obs_spec.shape[-1]),
+            observation_key=policy.observation_key,
+            group=group,
+            generator=streams["baseline"],
+            **(baseline_kwargs or {}),
+        )
+    collector = TwoHorizonCollector(
+        env,
+        policy,
+        gamma=gamma,
+        estimator=_collector_estimator(chosen),
+        generator=streams["horizons"],
+        group=group,
+        reward_key=_reward_key(env, group),
+        postproc=baseline,
+    )
+    loss = NetPGLoss(
+        policy,
+        estimator=_collector_estimator(chosen),
+        gamma=gamma,
+        unbiased_scale=unbiased_scale,
+        subtract_baseline=baseline is not None,
+        group=group,
+    )
+    consensus = None
+    if coupled:
+        graph = graph_from_name(topology, policy.head.n_agents, period=period)
+        consensus = ConsensusTransform(graph, weights=weights)
+    trainer = NetPGTrainer(
+        collector=collector, loss=loss, consensus=consensus, alpha0=alpha0, beta=beta
+    )
+    trainer.estimator = chosen
+    trainer.estimator_reason = reason
+    trainer.baseline = baseline
+    if baseline is not None:
+        for _ in range(int(baseline_warmup)):
+            collector.collect()  # the postproc fits b; no policy update
+    return trainer
+
+
+def _collector_estimator(estimator: str) -> str:
+    return "q" if estimator == "learned_baseline" else estimator
+
+
+@dataclass(frozen=True)
+class RunsValue:
+    """:func:`evaluate_runs` result: the pooled estimate and each run's mean ``[R]``."""
+
+    pooled: TeamValueEstimate
+    per_run: torch.Tensor
+
+
+def evaluate_runs(
+    env_fn: EnvFn,
+    policy: CoupledPolicy | None,
+    *,
+    n_replications: int,
+    episodes_per_run: int,
+    horizon: int,
+    gamma: float,
+    seed: int = 0,
+    batched: Literal["serial", "parallel"] = "serial",
+    exploration_type: ExplorationType = ExplorationType.RANDOM,
+) -> RunsValue:
+    """Discounted team value of every run's policy (or of the uniform random policy, ``None``).
+
+    Runs :func:`~netpg_torchrl.baselines.evaluation.evaluate_team_value` on an env of
+    batch ``[R, E]`` so that run ``r``'s policy plays episodes ``[r, :]``; the same
+    env, horizon, budget and seed serve the random baseline.
+    """
+    shape = (n_replications, episodes_per_run)
+
+    def batched_fn(*, n_envs: int, seed: int) -> EnvBase:
+        return make_batched_env(env_fn, shape, seed=seed, batched=batched)
+
+    est = evaluate_team_value(
+        batched_fn,
+        policy,
+        n_episodes=math.prod(shape),
+        horizon=horizon,
+        gamma=gamma,
+        seed=seed,
+        exploration_type=exploration_type,
+    )
+    return RunsValue(pooled=est, per_run=est.returns.reshape(shape).mean(-1))
+
+
+__all__ += ["DROPIN_ESTIMATORS", "ReshapeBatch", "RunsValue"]

@@ -1,0 +1,172 @@
+"""The drop-in builder on TorchRL-wrapped envs (PettingZoo, VMAS, the finite game)."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import PettingZooWrapper, SerialEnv, TransformedEnv, VmasEnv
+
+from netpg_torchrl.collectors import TwoHorizonCollector
+from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorParallelEnv
+from netpg_torchrl.modules import make_coupled_policy
+from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
+from netpg_torchrl.trainers.dropin import (
+    ReshapeBatch,
+    choose_estimator,
+    evaluate_runs,
+    make_batched_env,
+    make_dropin_netpg,
+)
+
+
+def _newsvendor_fn(*, n_envs: int, seed: int):
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+        return PettingZooWrapper(NewsvendorParallelEnv(n_agents=3), seed=seed)
+
+
+def _spread_fn(*, n_envs: int, seed: int):
+    mpe2 = pytest.importorskip("mpe2")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+        return PettingZooWrapper(mpe2.simple_spread_v4.parallel_env(N=2, max_cycles=4), seed=seed)
+
+
+def _finite_fn(*, batch_size, seed: int):
+    return FiniteMarkovPotentialGame(n_agents=2, batch_size=batch_size, seed=seed)
+
+
+def test_short_netpg_run_on_a_pettingzoo_env(capsys):
+    trainer = make_dropin_netpg(
+        _newsvendor_fn,
+        n_replications=2,
+        gamma=0.6,
+        alpha0=0.05,
+        policy_kwargs={"num_cells": (8,)},
+        baseline_kwargs={"num_cells": (8,)},
+    )
+    printed = capsys.readouterr().out
+    assert "estimator='learned_baseline'" in printed and "cannot be reset" in printed
+    env = trainer.collector.env
+    assert isinstance(env, TransformedEnv) and isinstance(env.base_env, SerialEnv)
+    assert env.batch_size == (2, 1)
+    assert trainer.policy.action_key == ("agent", "action")
+    assert isinstance(trainer.baseline, LearnedBaseline)
+    before = trainer.copies.detach().clone()
+    history = trainer.train(3)
+    assert history.batch_size == (3, 2)
+    for key in ("reward", "return_estimate", "grad_norm", "belief_error"):
+        assert torch.isfinite(history[key]).all(), key
+    assert not (trainer.copies.detach() == before).all()
+    assert (trainer.baseline.n_fits > 0).any()
+    value = evaluate_runs(
+        _newsvendor_fn, trainer.policy, n_replications=2, episodes_per_run=2, horizon=4, gamma=0.6
+    )
+    rand = evaluate_runs(
+        _newsvendor_fn, None, n_replications=2, episodes_per_run=2, horizon=4, gamma=0.6
+    )
+    assert value.per_run.shape == rand.per_run.shape == (2,)
+    assert value.pooled.n_episodes == 4
+    trainer.collector.shutdown()
+
+
+def test_terminating_pettingzoo_env_is_reset_and_invalid_samples_flagged():
+    # max_cycles=4: PettingZoo refuses to step a finished episode, so the collector
+    # must reset it; samples with T1 >= 4 have no state at T1.
+    env = make_batched_env(_spread_fn, (6, 1), seed=0)
+    policy = make_coupled_policy(env, n_replications=6, num_cells=(8,))
+    collector = TwoHorizonCollector(
+        env, policy, gamma=0.9, estimator="q", group="agent", generator=torch.Generator()
+    )
+    for _ in range(3):
+        batch = collector.collect()
+        assert torch.equal(batch["valid"], batch["T1"] < 4)
+        assert int(batch["env_steps"].max()) <= 4  # stops once every lane is done
+    env.close()
+
+
+def test_estimator_choice_for_restorable_and_plain_envs(capsys):
+    finite = _finite_fn(batch_size=(2, 1), seed=0)
+    assert choose_estimator(finite)[0] == "advantage"
+    trainer = make_dropin_netpg(
+        _finite_fn, n_replications=2, gamma=0.6, policy_kwargs={"num_cells": (4,)}
+    )
+    assert trainer.estimator == "advantage" and trainer.collector.env.batch_size == (2, 2)
+    assert "can be reset to a saved state" in capsys.readouterr().out
+    trainer.train(2)
+    td = make_dropin_netpg(_finite_fn, n_replications=2, estimator="td", verbose=False)
+    assert td.collector.env.batch_size == (2, 3)
+    with pytest.raises(ValueError, match="cannot be reset to one"):
+        make_dropin_netpg(_newsvendor_fn, n_replications=1, estimator="advantage")
+    with pytest.raises(ValueError, match="not one of"):
+        make_dropin_netpg(_newsvendor_fn, n_replications=1, estimator="gae")
+
+
+def test_flat_vmas_batch_is_reshaped_and_partial_resets_pass_through():
+    def vmas_fn(*, n_envs, seed):
+        return VmasEnv("navigation", num_envs=n_envs, n_agents=2, max_steps=3, seed=seed)
+
+    env = make_batched_env(vmas_fn, (2, 3, 1), seed=0)
+    assert isinstance(env.transform, ReshapeBatch) and env.batch_size == (2, 3, 1)
+    td = env.reset()
+    td = env.rand_step(td)
+    td.set("_reset", torch.tensor([True, False]).view(2, 1, 1, 1).expand(2, 3, 1, 1).clone())
+    out = env.reset(td)  # a partial reset of run 0, through the reshape
+    assert out.batch_size == (2, 3, 1)
+    trainer = make_dropin_netpg(
+        vmas_fn,
+        n_replications=2,
+        samples_per_run=3,
+        verbose=False,
+        policy_kwargs={"num_cells": (8,)},
+        baseline_kwargs={"num_cells": (8,)},
+    )
+    m = trainer.train(2)
+    assert m.batch_size == (2, 2) and torch.isfinite(m["reward"]).all()
+
+
+class _RootRewardGame(FiniteMarkovPotentialGame):
+    """The finite game with its (identical) reward at the root, ``[*B, 1]``."""
+
+    def _make_spec(self):
+        super()._make_spec()
+        self.reward_spec = Composite(
+            reward=Unbounded(shape=(*self.batch_size, 1)), shape=self.batch_size
+        )
+
+    def _step(self, tensordict):
+        out = super()._step(tensordict)
+        r = out.pop(("agents", "reward"))
+        out.set("reward", r[..., 0, :])
+        return out
+
+
+def test_a_root_reward_is_shared_by_all_agents():
+    env = _RootRewardGame(n_agents=3, batch_size=(4, 1), seed=0)
+    ref = FiniteMarkovPotentialGame(n_agents=3, batch_size=(4, 1), seed=0)
+    qs = []
+    for e, key in ((env, "reward"), (ref, None)):
+        policy = make_coupled_policy(
+            e, n_replications=4, num_cells=(8,), init_generator=torch.Generator()
+        )
+        policy.generator = torch.Generator().manual_seed(1)
+        c = TwoHorizonCollector(
+            e, policy, gamma=0.6, estimator="q", generator=torch.Generator(), reward_key=key
+        )
+        qs.append(c.collect()["agents", "q_value"])
+    assert qs[0].shape == (4, 3, 1)
+    assert torch.equal(qs[0], qs[1])
+
+
+def test_unknown_batch_shapes_are_rejected():
+    def odd_fn(*, n_envs, seed):
+        return FiniteMarkovPotentialGame(n_agents=2, batch_size=(n_envs + 1,))
+
+    with pytest.raises(ValueError, match="batch_size"):
+        make_batched_env(odd_fn, (2, 1))
+    td = TensorDict({}, batch_size=[])
+    assert td.batch_size == ()

@@ -1,0 +1,75 @@
+"""The main example end to end, in a tiny configuration, as a user runs it."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from netpg_torchrl.trainers import METRICS
+from netpg_torchrl.trainers.logging import read_wandb_offline_run
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "examples" / "newsvendor_netpg.py"
+
+
+def _load_example():
+    spec = importlib.util.spec_from_file_location("newsvendor_netpg_example", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit) as info:
+        _load_example().main(["--help"])
+    assert info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    for flag in ("--estimator", "--policy", "--topology", "--replications", "--iterations"):
+        assert flag in text
+    for flag in ("--alpha0", "--beta", "--seed", "--output-dir", "--logger", "--resume"):
+        assert flag in text
+    assert "(default: 20)" in text and "(default: 300)" in text  # the example's own defaults
+
+
+def test_example_runs_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLE), "--iterations", "3", "--replications", "2"]
+        + ["--output-dir", str(out), "--seed", "1"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr
+    for name in (
+        "config.yaml",
+        "config.json",
+        "checkpoint.pt",
+        "metrics.csv",
+        "metrics_replications.csv",
+        "metrics.pt",
+        "metrics.png",
+    ):
+        assert (out / name).is_file(), name
+        assert str(out / name) in proc.stdout  # the example says where everything went
+    assert (out / "metrics.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 3
+    for key in METRICS:
+        for stat in ("mean", "ci_low", "ci_high"):
+            assert f"{key}/{stat}" in rows[0]
+    runs = list((out / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1  # one W&B run per configuration, offline by default
+    history = read_wandb_offline_run(runs[0]).history
+    assert [h["reward/step"] for h in history] == [1, 2, 3]
+    assert "reward -" not in proc.stdout and "reward (replication mean" in proc.stdout

@@ -1,0 +1,110 @@
+"""Logging: replication means and 95% bands through TorchRL loggers, read back from disk."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from netpg_torchrl.trainers import METRICS
+from netpg_torchrl.trainers.config import ExperimentConfig, NetPGConfig, RunConfig
+from netpg_torchrl.trainers.logging import (
+    ci_band,
+    ema,
+    make_loggers,
+    read_wandb_offline_run,
+    summarize,
+    write_results,
+)
+from netpg_torchrl.trainers.run import run_experiment
+
+
+@pytest.fixture(autouse=True)
+def _offline_wandb(monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+
+
+def test_ci_band_matches_the_formula():
+    x = torch.tensor([[1.0, 2.0, 4.0], [0.0, 0.0, 0.0]])
+    mean, low, high = ci_band(x, dim=1)
+    m = 7 / 3
+    sd = math.sqrt(sum((v - m) ** 2 for v in (1, 2, 4)) / 2)
+    assert mean[0].item() == pytest.approx(m)
+    assert high[0].item() - m == pytest.approx(1.96 * sd / math.sqrt(3))
+    assert low[1] == high[1] == 0
+    mean, low, high = ci_band(torch.tensor([[3.0]]), dim=1)  # R = 1: no band
+    assert low.item() == high.item() == 3.0
+
+
+def test_ema_matches_a_loop():
+    x = torch.randn(30, 4, generator=torch.Generator().manual_seed(0))
+    y, acc = [], x[0].double()
+    for t in range(30):
+        acc = x[0].double() if t == 0 else 0.95 * acc + 0.05 * x[t].double()
+        y.append(acc)
+    assert torch.allclose(ema(x), torch.stack(y))
+
+
+def test_summary_keys():
+    m = TensorDict({k: torch.arange(4.0) for k in METRICS}, batch_size=[4])
+    s = summarize(m)
+    assert set(s) == {f"{k}/{stat}" for k in METRICS for stat in ("mean", "ci_low", "ci_high")}
+    assert s["reward/mean"] == 1.5
+
+
+def test_wandb_offline_run_reads_back(tmp_path):
+    """One offline W&B run per configuration; history, config and group read back from disk."""
+    cfg = ExperimentConfig(
+        NetPGConfig(n_replications=3, seed=1),
+        RunConfig(
+            n_iterations=3,
+            output_dir=str(tmp_path),
+            logger=["wandb", "csv"],
+            wandb_group="sweep-A",
+            progress=False,
+            checkpoint_every=0,
+            plot=False,
+        ),
+    )
+    result = run_experiment(cfg, log=None)
+    run = read_wandb_offline_run(result.files["wandb_run"])
+    assert run.group == "sweep-A" and run.name == cfg.exp_name
+    assert run.config["netpg"]["n_replications"] == 3  # config logged with the run
+    assert run.config["run"]["wandb_group"] == "sweep-A"
+    assert len(run.history) == 3
+    for t, row in enumerate(run.history):
+        expected = summarize(result.metrics[t])
+        for key, value in expected.items():
+            assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
+        assert row["reward/step"] == t + 1  # TorchRL's per-prefix step = iteration
+    assert run.summary["final/reward/mean"] == pytest.approx(run.history[-1]["reward/mean"])
+
+    # The CSV logger wrote one file per summary series, the results one row per iteration.
+    scalars = result.files["csv_logs"] / "scalars"
+    assert (scalars / "reward" / "ci_high.csv").read_text().count("\n") == 3
+    with open(result.files["metrics_csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3]
+    assert float(rows[-1]["reward/mean"]) == pytest.approx(run.history[-1]["reward/mean"])
+
+
+def test_per_replication_files(tmp_path):
+    h = TensorDict({k: torch.randn(4, 2) for k in METRICS}, batch_size=[4, 2])
+    paths = write_results(h, tmp_path)
+    with open(paths["replications_csv"]) as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 8 and set(METRICS) <= set(rows[0])
+    assert float(rows[3]["reward"]) == pytest.approx(h["reward"][1, 1].item())
+    saved = torch.load(paths["metrics_pt"], weights_only=True)
+    assert torch.equal(saved["grad_norm"], h["grad_norm"])
+
+
+@pytest.mark.skipif(importlib.util.find_spec("tensorboard") is not None, reason="installed")
+def test_tensorboard_missing_is_explained(tmp_path):
+    with pytest.raises(ImportError, match="pip install tensorboard"):
+        make_loggers(["tensorboard"], exp_name="x", output_dir=tmp_path, config={})

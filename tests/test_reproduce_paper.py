@@ -1,0 +1,43 @@
+"""The reproduction script's --quick mode (the full run is a benchmark, not a test)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import reproduce_paper  # noqa: E402
+
+
+def test_quick_reproduction_writes_figures_csv_and_claims(tmp_path):
+    doc = reproduce_paper.main(["--quick", "--out", str(tmp_path)])
+    for name in ("figure1.png", "figure2.png", "figure3.png", "metrics.csv", "summary.json"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert len(summary["final"]) == 22  # 18 configurations of Fig. 1 + 4 more topologies
+    assert set(summary["selected_alpha0"]) == {
+        f"{p}-{e}" for p in ("coupled", "independent") for e in ("q", "advantage", "td")
+    }
+    assert all(v in (10.0, 1.0, 0.1) for v in summary["selected_alpha0"].values())
+    claims = {row["claim"] for row in summary["claims"]}
+    assert any("belief errors" in c for c in claims) and any("topologies" in c for c in claims)
+    header = (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert header[:2] == ["config", "iteration"] and "belief_error_ema_ci_high" in header
+    assert (
+        len((tmp_path / "metrics.csv").read_text().splitlines()) == 1 + 22 * 20
+    )  # 20 iterations each
+    assert doc["setup"]["T_f"] == 20
+
+
+def test_ema_matches_loop():
+    import torch
+
+    x = torch.randn(50, 3)
+    out = reproduce_paper.ema(x, 0.05)
+    m = x[0].clone()
+    for t in range(50):
+        m = m if t == 0 else 0.95 * m + 0.05 * x[t]
+        torch.testing.assert_close(out[t], m)
