@@ -325,3 +325,59 @@ def test_max_steps_guard():
     )
     with pytest.raises(RuntimeError, match="exceeds max_steps=2"):
         col.collect()
+
+
+def test_value_lane_that_terminated_before_its_restart_counts_again():
+    """Regression: lane 1 acts (and may terminate) from t = 0; restarted at s_T1 it must sum again."""
+    from netpg_torchrl.collectors import TwoHorizonCollector
+    from netpg_torchrl.envs import NewsvendorEnv
+    from netpg_torchrl.modules import (
+        CoupledCategoricalHead,
+        CoupledPolicy,
+        InventoryLinearFeatures,
+        make_belief_copies,
+        paper_parameters,
+    )
+
+    class Terminating(NewsvendorEnv):
+        def _step(self, td):
+            out = super()._step(td)
+            term = (td["agents", "action"] == td["phase"].unsqueeze(-1)).sum(-1, keepdim=True) >= 3
+            out.set("terminated", term)
+            out.set("done", term | out["truncated"])
+            return out
+
+    R, N = 200, 3
+    params = paper_parameters(R, N, std=1.0, generator=torch.Generator().manual_seed(0))
+    head = CoupledCategoricalHead(
+        make_belief_copies(params, init="exact"), features=InventoryLinearFeatures()
+    )
+    policy = CoupledPolicy(
+        head, observation_key=("agents", "inventory"), generator=torch.Generator().manual_seed(2)
+    )
+    log = []
+
+    class Recorder(torch.nn.Module):
+        in_keys, action_key = policy.in_keys, policy.action_key
+
+        def forward(self, td):
+            td = policy(td)
+            log.append(((td["agents", "action"] == td["phase"].unsqueeze(-1)).sum(-1) >= 3).clone())
+            return td
+
+    env = Terminating(n_agents=N, batch_size=[R, 2], seed=0, initial_inventory=0.0)
+    col = TwoHorizonCollector(
+        env,
+        Recorder(),
+        gamma=0.9,
+        estimator="advantage",
+        generator=torch.Generator().manual_seed(3),
+    )
+    b = col.collect()
+    t1 = b["T1"]
+    died_early = torch.stack([log[t][:, 1] & (t < t1) for t in range(len(log))]).any(0) & b["valid"]
+    assert died_early.sum() >= 5  # the scenario happens
+    values = b["agents", "value"][died_early, 0, 0]
+    assert (
+        values != 0
+    ).all()  # every such lane summed its rollout from s_T1 (costs are never 0 here)
