@@ -208,3 +208,23 @@ def test_example_fused_backend_end_to_end(tmp_path):
     resume = parse_args(["--backend", "fused", "--resume", "--output-dir", str(tmp_path)])
     with pytest.raises(ValueError, match="no checkpoint"):
         run_experiment(resume, log=None)
+
+
+def test_run_can_be_called_again_without_reusing_an_old_episode():
+    e = _engine(R=10, seed=9)
+    last = e.run(3)[-1]
+    first = e.run(1)[0]
+    assert (e.it == 4).all()
+    # a stale episode would give iteration 4 exactly iteration 3's estimates in every run
+    assert not torch.equal(first["reward"], last["reward"])
+    assert not torch.equal(first["return_estimate"], last["return_estimate"])
+
+
+def test_fast_and_stable_sampling_paths_agree():
+    e = _engine(R=50, seed=2)
+    u = torch.rand(e.N, e.L, e.B, generator=torch.Generator().manual_seed(0))
+    assert e._fast_exp
+    fast = e._act(u)
+    e._fast_exp = False
+    stable = e._act(u)
+    assert (fast == stable).float().mean() > 0.999  # identical up to float rounding at ties

@@ -156,6 +156,8 @@ class FusedNewsvendorNetPG:
         self.theta = th.permute(1, 2, 3, 4, 0).contiguous()
         self._mask = offdiag_neg_inf(N, dtype=dtype).view(N, N, 1, 1, 1)
         self._log_nm1 = math.log(N - 1)
+        self._offdiag = (~torch.eye(N, dtype=torch.bool)).to(dtype).view(N, N, 1, 1, 1)
+        self._fast_exp = self._logit_bound() < self._EXP_SAFE
 
         # ---- episode state
         self.inv = torch.empty(N, self.L, B, dtype=dtype)
@@ -213,19 +215,40 @@ class FusedNewsvendorNetPG:
         self.acc[:, idx] = 0.0
 
     # ------------------------------------------------------------------ the loop
+    #: |x| below which exp(x) is computed without max-subtraction (exp(40) ~ 2e17, exp(-40) ~ 4e-18:
+    #: far from float32 overflow and underflow even summed over agents).
+    _EXP_SAFE = 40.0
+
+    def _logit_bound(self) -> float:
+        """max |x^i_j(k)| over all runs and states: inventories never exceed max(D, s_0)."""
+        s_max = max(self.D, self.s0)
+        return float((self.theta[:, :, :, 0].abs() + s_max * self.theta[:, :, :, 1].abs()).amax())
+
     def _act(self, u: torch.Tensor) -> torch.Tensor:
-        """Every lane's joint action under each agent's own copies: ``[N, L, B]``."""
+        """Every lane's joint action under each agent's own copies: ``[N, L, B]``.
+
+        Inverse-CDF sampling on unnormalised weights ``exp(z^i_i)``. While every logit
+        is small (:meth:`_logit_bound`) the weights are ``exp(x_ii) (N-1) / sum_{j != i}
+        exp(x_ij)`` directly (one exp per entry); otherwise the stable log-sum-exp
+        path with max-subtraction is used. Both sample the same distribution.
+        """
         th = self.theta.unsqueeze(4)  # [N, N, K, 2, 1, B]
         s = self.inv.unsqueeze(0).unsqueeze(2)  # [1, N_o, 1, L, B]
         x = torch.addcmul(th[:, :, :, 0], th[:, :, :, 1], s)  # [N_h, N_o, K, L, B]
         idx = torch.arange(self.N)
-        z = x[idx, idx]  # [N, K, L, B]
-        xm = x + self._mask
-        m = xm.amax(1, keepdim=True)
-        lse = (xm - m).exp_().sum(1).log_().add_(m.squeeze(1)).sub_(self._log_nm1)
-        z = torch.where(self.coupled, z - lse, z)
-        z = z - z.amax(1, keepdim=True)
-        cdf = z.exp_().cumsum(1)  # [N, K, L, B]
+        if self._fast_exp:
+            e = x.exp_()
+            own = e[idx, idx]  # exp(x^i_i), [N, K, L, B]
+            others = (e * self._offdiag).sum(1)  # sum_{j != i} exp(x^i_j)
+            w = torch.where(self.coupled, own / others, own)  # the constant N-1 cancels
+        else:
+            z = x[idx, idx]
+            xm = x + self._mask
+            m = xm.amax(1, keepdim=True)
+            lse = (xm - m).exp_().sum(1).log_().add_(m.squeeze(1)).sub_(self._log_nm1)
+            z = torch.where(self.coupled, z - lse, z)
+            w = (z - z.amax(1, keepdim=True)).exp_()
+        cdf = w.cumsum(1)  # [N, K, L, B]
         thresh = u * cdf[:, -1]
         a = (cdf < thresh.unsqueeze(1)).sum(1)
         return a.clamp_max_(self.K - 1)
@@ -314,6 +337,7 @@ class FusedNewsvendorNetPG:
         w = self.w_table[step, :, :, idx]  # [F, N, N]
         mixed = consensus_mix(theta.permute(4, 0, 1, 2, 3), w, param_ndim=2)
         self.theta[..., idx] = mixed.permute(1, 2, 3, 4, 0)
+        self._fast_exp = self._logit_bound() < self._EXP_SAFE
         berr = belief_error(TensorDict({"theta": mixed}, batch_size=mixed.shape[:3]))
         # independent learners keep no beliefs: their belief error is reported as 0
         berr = torch.where(self.coupled[idx], berr.to(self.dtype), 0.0)
@@ -330,6 +354,7 @@ class FusedNewsvendorNetPG:
                 f"theta has shape {tuple(theta.shape)}; expected {expected} (runs, holder, owner, K, 2)."
             )
         self.theta = theta.to(self.dtype).permute(1, 2, 3, 4, 0).contiguous()
+        self._fast_exp = self._logit_bound() < self._EXP_SAFE
 
     def parameters(self) -> torch.Tensor:
         """The copies in the standard layout ``[B, N_holder, N_owner, K, 2]``."""
@@ -368,8 +393,9 @@ class FusedNewsvendorNetPG:
                 idx = ready.nonzero().squeeze(-1)
                 if idx.numel():
                     self._update(idx, record)
-                    more = idx[self.it[idx] < target[idx]]
-                    self._start_episodes(more)
+                    # every updated run starts a fresh episode, also one that reached its
+                    # target: a later run() call must not re-apply this episode's gradient
+                    self._start_episodes(idx)
                     if bar is not None:
                         done = int((self.it - (target - T)).sum())
                         bar.update(done - done_before)
