@@ -17,15 +17,24 @@ from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorEnv, Newsven
 from netpg_torchrl.graphs import CommunicationGraph, graph_from_name
 from netpg_torchrl.modules import (
     CoupledCategoricalHead,
+    CoupledGaussianHead,
     CoupledPolicy,
     InventoryLinearFeatures,
     MLPFeatures,
     make_belief_copies,
+    make_coupled_policy,
     mellowmax,
     mellowmax_others,
 )
-from netpg_torchrl.objectives import NetPGLoss, PolynomialDecay
-from netpg_torchrl.trainers import NetPGTrainer, make_newsvendor_netpg
+from netpg_torchrl.objectives import LearnedBaseline, NetPGLoss, PolynomialDecay
+from netpg_torchrl.trainers import (
+    FusedNewsvendorNetPG,
+    FusedRunSpec,
+    NetPGTrainer,
+    make_dropin_netpg,
+    make_newsvendor_netpg,
+    run_experiment,
+)
 from netpg_torchrl.transforms import ConsensusTransform, belief_error, consensus_mix
 
 __version__ = "0.1.0"
@@ -34,9 +43,13 @@ __all__ = [
     "CommunicationGraph",
     "ConsensusTransform",
     "CoupledCategoricalHead",
+    "CoupledGaussianHead",
     "CoupledPolicy",
     "FiniteMarkovPotentialGame",
+    "FusedNewsvendorNetPG",
+    "FusedRunSpec",
     "InventoryLinearFeatures",
+    "LearnedBaseline",
     "MLPFeatures",
     "NetPGLoss",
     "NetPGTrainer",
@@ -49,8 +62,11 @@ __all__ = [
     "graph_from_name",
     "lanes_for",
     "make_belief_copies",
+    "make_coupled_policy",
+    "make_dropin_netpg",
     "make_newsvendor_netpg",
     "mellowmax",
     "mellowmax_others",
+    "run_experiment",
     "sample_geometric",
 ]

@@ -1,6 +1,15 @@
 """The NetPG loss (eq. ``eq_def_sg``) and the step-size schedule (Assumption ``as_step``)."""
 
+from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
 from netpg_torchrl.objectives.netpg import NetPGLoss, estimate_return
+from netpg_torchrl.objectives.paper_score import paper_score_bl
 from netpg_torchrl.objectives.schedules import PolynomialDecay, check_beta
 
-__all__ = ["NetPGLoss", "PolynomialDecay", "check_beta", "estimate_return"]
+__all__ = [
+    "LearnedBaseline",
+    "NetPGLoss",
+    "PolynomialDecay",
+    "check_beta",
+    "estimate_return",
+    "paper_score_bl",
+]

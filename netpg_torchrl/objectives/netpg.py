@@ -47,7 +47,8 @@ def estimate_return(
 def _need(x, name, estimator):
     if x is None:
         raise KeyError(
-            f"the {estimator!r} estimator needs ('agents', {name!r}); collect with "
+            f"the {estimator!r} estimator needs the collector's {name!r} estimate (key set by "
+            f"NetPGLoss.set_keys({name}=...), default ('agents', {name!r})); collect with "
             f"TwoHorizonCollector(estimator={estimator!r})."
         )
 
@@ -96,8 +97,8 @@ class NetPGLoss(LossModule):
 
     Input keys (``_AcceptedKeys``; see :class:`~netpg_torchrl.collectors.TwoHorizonCollector`)
     and output entries: ``loss_netpg`` (scalar) and detached diagnostics
-    ``reward_estimate`` ``[*R]`` (mean over agents of ``hat Q``), ``return_estimate``
-    ``[*R]`` (mean ``hat R``) and ``score_norm`` ``[*R]``.
+    ``reward_estimate`` ``[*R]`` (mean over agents of ``hat Q``) and ``return_estimate``
+    ``[*R]`` (mean ``hat R``).
     """
 
     @dataclass
