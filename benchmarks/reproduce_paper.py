@@ -124,17 +124,9 @@ def fig1_configs() -> dict[str, list[dict]]:
     return groups
 
 
-def final_value(series: torch.Tensor, tail: int) -> torch.Tensor:
+def final_value(series: torch.Tensor) -> torch.Tensor:
     """Per-replication final value: the EMA at T_f (last iteration)."""
     return ema(series)[-1]
-
-
-def run_jobs(jobs: list[dict], processes: int) -> list[dict]:
-    if processes <= 1 or len(jobs) == 1:
-        return [run_group(j) for j in jobs]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(processes, len(jobs))) as pool:
-        return pool.map(run_group, jobs)
 
 
 def schedule(jobs: list[dict], processes: int) -> list[list[dict]]:
@@ -168,7 +160,7 @@ def summarize(results: dict, T: int) -> dict:
     for name, m in results.items():
         entry = {}
         for k in METRIC_NAMES:
-            f = final_value(m[k], 100)
+            f = final_value(m[k])
             mean, lo, hi = band(f)
             entry[k] = {"final_mean": float(mean), "ci_low": float(lo), "ci_high": float(hi)}
         early = min(400, T) - 1
@@ -217,7 +209,7 @@ def claims(summary: dict, best: dict, topo_names: dict) -> list[dict]:
                 "measured": ", ".join(f"{LABEL[e]} {v:.3g}" for e, v in g.items())
                 + " (mean over iterations and replications)",
                 "holds": bool(g["q"] >= max(g["advantage"], g["td"])),
-                "criterion": "mean (1/N)||grad|| of Q >= Adv and TD",
+                "criterion": "mean (1/N) ‖grad‖ of Q >= Adv and TD",
             }
         )
     be = {est: fin(best[("coupled", est)], "belief_error")["final_mean"] for est in ESTIMATORS}
@@ -347,6 +339,27 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
     return files
 
 
+def write_claims_md(doc: dict, path: Path) -> None:
+    """The claims table (paper's claim, measured value, holds?) as markdown."""
+    setup = doc["setup"]
+    lines = [
+        f"Full run: {len(doc['final'])} configurations x {setup['replications']} replications x "
+        f"{setup['T_f']} iterations in {doc['wall_time_s']:.0f} s ({setup['processes']} processes). "
+        f"Gradient scale: {setup.get('gradient_scale', setup.get('unbiased_scale'))}. "
+        "Selected alpha_0: "
+        + ", ".join(f"{k} {v:g}" for k, v in doc["selected_alpha0"].items())
+        + ".",
+        "",
+        "| paper's claim | measured (final EMA, 95% CI over replications) | holds? | criterion |",
+        "|---|---|---|---|",
+    ]
+    for row in doc["claims"]:
+        lines.append(
+            f"| {row['claim']} | {row['measured']} | {'yes' if row['holds'] else '**no**'} | {row['criterion']} |"
+        )
+    path.write_text("\n".join(lines) + "\n")
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
@@ -365,6 +378,11 @@ def main(argv=None) -> dict:
         "--quick", action="store_true", help="3 replications x 20 iterations, one process"
     )
     p.add_argument(
+        "--table-only",
+        action="store_true",
+        help="rewrite claims.md from --out/summary.json and exit",
+    )
+    p.add_argument(
         "--unbiased-scale",
         action="store_true",
         help="multiply the gradients by 1/(1-gamma) as the library does by default; without it "
@@ -374,6 +392,10 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.quick:
         args.replications, args.iterations, args.processes = 3, 20, 1
+    if args.table_only:
+        doc = json.loads((args.out / "summary.json").read_text())
+        write_claims_md(doc, args.out / "claims.md")
+        return doc
     figs = {int(f) for f in args.figures.split(",") if f}
     if not figs <= {1, 2, 3}:
         p.error(f"--figures must list 1, 2 and/or 3, got {args.figures!r}")
@@ -414,7 +436,7 @@ def main(argv=None) -> dict:
         for est in ESTIMATORS:
             cands = [c["name"] for c in groups[est] if c["policy"] == pol]
             best[(pol, est)] = max(
-                cands, key=lambda n: float(final_value(results[n]["reward"], 100).mean())
+                cands, key=lambda n: float(final_value(results[n]["reward"]).mean())
             )
 
     # ---- stage 2: Figure 3 topologies with Figure 1's alpha_0 for coupled advantage
@@ -486,10 +508,11 @@ def main(argv=None) -> dict:
         "claims": table,
         "wall_time_s": wall,
         "engines": timings,
-        "files": files + ["metrics.csv"],
+        "files": files + ["metrics.csv", "claims.md"],
     }
     with open(args.out / "summary.json", "w") as f:
         json.dump(doc, f, indent=2)
+    write_claims_md(doc, args.out / "claims.md")
     print(
         f"reproduction: {len(results)} configurations x {R} replications x {T} iterations in {wall:.1f} s"
     )

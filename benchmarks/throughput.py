@@ -182,7 +182,10 @@ def main(argv=None):
         print(
             f"{r['name']:22s} {r['lane_steps_per_s']:14.0f} {r['iterations_per_s']:10.1f} {rl:13.2f} {ri:9.2f} {r['peak_rss_mb']:8.0f}"
         )
-    scale_n = [measure("fused", 1, R=R, N=n, iters=3 if q else 20) for n in (5, 10, 20, 50)]
+    scale_n = [
+        measure("fused", 1, R=R, N=n, iters=3 if q else (20 if n <= 20 else 5))
+        for n in (5, 10, 20, 50)
+    ]
     print(f"\n== fused engine vs N (R={R}) ==")
     print(f"{'N':>4s} {'lane-steps/s':>14s} {'iters/s':>10s} {'us/lane-step':>13s} {'peak MB':>8s}")
     for r in scale_n:
