@@ -284,6 +284,14 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
         if log:
             ax.set_yscale("log")
 
+    def save(fig, axes, name: str) -> str:
+        for ax in axes:
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=120)
+        plt.close(fig)
+        return name
+
     files = []
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for pol, tag in (("coupled", "Star"), ("independent", "Ind")):
@@ -300,12 +308,7 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
     axes[1].set(
         title="$\\frac{1}{N}\\sum_i\\|\\hat\\nabla_i u_i\\|$ (Fig. 1 right)", xlabel="iteration t"
     )
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "figure1.png", dpi=120)
-    files.append("figure1.png")
-    plt.close(fig)
+    files.append(save(fig, axes, "figure1.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     for est in ESTIMATORS:
@@ -316,12 +319,7 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
         curve(axes[1], results[n]["belief_error"], t, log=True)
     axes[0].set(title="Belief error, time-varying star (Fig. 2 left)", xlabel="iteration t")
     axes[1].set(title="Belief error, Adv, topologies (Fig. 2 right)", xlabel="iteration t")
-    axes[0].legend(fontsize=7)
-    axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "figure2.png", dpi=120)
-    files.append("figure2.png")
-    plt.close(fig)
+    files.append(save(fig, axes, "figure2.png"))
 
     if topo_names:
         fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
@@ -330,12 +328,7 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
             curve(axes[1], results[n]["grad_norm"], t, log=True)
         axes[0].set(title="Reward by topology, Adv (Fig. 3 left)", xlabel="iteration t")
         axes[1].set(title="Gradient norm by topology (Fig. 3 right)", xlabel="iteration t")
-        axes[0].legend(fontsize=7)
-        axes[1].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / "figure3.png", dpi=120)
-        files.append("figure3.png")
-        plt.close(fig)
+        files.append(save(fig, axes, "figure3.png"))
     return files
 
 
