@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-from netpg_torchrl.graphs.validation import check_connectivity, is_connected
+from netpg_torchrl.graphs.validation import _check_square_bool, check_connectivity, is_connected
 
 __all__ = [
     "GRAPH_NAMES",
@@ -97,12 +97,7 @@ def round_robin_split(adjacency: torch.Tensor, period: int) -> torch.Tensor:
 
 
 def _check_adjacency(adj: torch.Tensor, *, name: str) -> None:
-    if not isinstance(adj, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(adj).__name__}.")
-    if adj.ndim < 2 or adj.shape[-1] != adj.shape[-2]:
-        raise ValueError(f"{name} must have shape [..., N, N], got {tuple(adj.shape)}.")
-    if adj.dtype != torch.bool:
-        raise TypeError(f"{name} must be a bool tensor, got dtype {adj.dtype}; use adj.bool().")
+    _check_square_bool(adj, name=name)
     if not torch.equal(adj, adj.mT):
         bad = (adj != adj.mT).nonzero()[0].tolist()
         raise ValueError(
