@@ -412,16 +412,18 @@ def main(argv=None) -> dict:
     ]
     stage1 = run_bins(schedule(jobs, args.processes))
     results, timings = {}, []
+
+    def collect(stage_results: list[dict], stage: int) -> None:
+        for res in stage_results:
+            results.update(res["results"])
+            keys = ("estimator", "runs", "wall_s", "global_steps", "lane_steps")
+            timings.append({k: res[k] for k in keys} | {"stage": stage})
+
     alpha_of = {}
     for job in jobs:
         for c in job["configs"]:
             alpha_of[c["name"]] = c["alpha0"]
-    for res in stage1:
-        results.update(res["results"])
-        timings.append(
-            {k: res[k] for k in ("estimator", "runs", "wall_s", "global_steps", "lane_steps")}
-            | {"stage": 1}
-        )
+    collect(stage1, 1)
     for n in results:
         results[n]["_alpha0"] = alpha_of[n]
     best = {}
@@ -455,12 +457,7 @@ def main(argv=None) -> dict:
             for i in range(min(args.processes, len(cfgs)))
         ]
         stage2 = run_bins(bins)
-        for res in stage2:
-            results.update(res["results"])
-            timings.append(
-                {k: res[k] for k in ("estimator", "runs", "wall_s", "global_steps", "lane_steps")}
-                | {"stage": 2}
-            )
+        collect(stage2, 2)
         for c in cfgs:
             results[c["name"]]["_alpha0"] = a0
             topo_names[c["topology"]] = c["name"]
