@@ -23,14 +23,7 @@ import math
 
 import torch
 
-__all__ = ["paper_features_bl", "paper_score_bl", "offdiag_neg_inf"]
-
-
-def offdiag_neg_inf(n: int, *, dtype=torch.float32, device=None) -> torch.Tensor:
-    """``[N, N]`` with ``-inf`` on the diagonal and ``0`` elsewhere (mask by addition)."""
-    m = torch.zeros(n, n, dtype=dtype, device=device)
-    m.fill_diagonal_(float("-inf"))
-    return m
+__all__ = ["paper_features_bl", "paper_score_bl"]
 
 
 def paper_features_bl(theta: torch.Tensor, inventory: torch.Tensor) -> torch.Tensor:
@@ -61,15 +54,15 @@ def paper_score_bl(
     onehot = torch.nn.functional.one_hot(action, k).movedim(-1, 1).to(x.dtype)  # [N, K, *B]
     extra = (1,) * (x.ndim - 3)
     # independent: grad of log softmax(x_ii)
-    g_ind = onehot - torch.softmax(own, dim=1)
+    g_ind = onehot - _softmax(own, 1)
     # coupled: mellowmax over j != n for every holder i and agent n -> [N_h, N_n, K, *B]
-    mask = offdiag_neg_inf(n, dtype=x.dtype, device=x.device).view(1, n, n, 1, *extra)
-    xx = x.unsqueeze(1) + mask  # [N_h, N_n, N_j, K, *B]
-    lse = torch.logsumexp(xx, dim=2)  # log sum_{j != n} exp x^i_j
+    others = torch.tensor([[j for j in range(n) if j != m] for m in range(n)], device=x.device)
+    lse = _logsumexp(x[:, others], 2)  # log sum_{j != n} exp x^i_j, from [N_h, N_n, N-1, K, *B]
     z = x - (lse - math.log(n - 1))  # z^i_n
-    pi = torch.softmax(z, dim=2)
+    pi = _softmax(z, 2)
     e = onehot.unsqueeze(0) - pi  # [N_h, N_n, K, *B]
-    w = torch.exp(own.unsqueeze(1) - lse)  # weight of j = i in agent n's mellowmax
+    # weight of j = i in agent n's mellowmax (<= 1 for n != i; the n = i entries are dropped)
+    w = (own.unsqueeze(1) - lse).clamp_(_EXP_FLOOR, 0.0).exp_()
     eye = torch.eye(n, dtype=torch.bool, device=x.device).view(n, n, 1, *extra)
     w = w.masked_fill(eye, 0.0)
     g_cpl = e[idx, idx] - (w * e).sum(1)
@@ -78,3 +71,19 @@ def paper_score_bl(
     else:
         g = torch.where(coupled.view(*([1] * 2), *coupled.shape), g_cpl, g_ind)
     return torch.stack([g, g * inventory.unsqueeze(1)], dim=2)
+
+
+#: torch's CPU ``exp`` (and ``softmax`` / ``logsumexp``, which call it) runs 7-200x slower
+#: when any argument lies outside about ``[-87, 87]``; terms below ``e^-80`` relative to the
+#: largest are floored there, which changes nothing at float32 precision.
+_EXP_FLOOR = -80.0
+
+
+def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    m = x.amax(dim, keepdim=True)
+    return (x - m).clamp_min_(_EXP_FLOOR).exp_().sum(dim).log_().add_(m.squeeze(dim))
+
+
+def _softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    e = (x - x.amax(dim, keepdim=True)).clamp_min_(_EXP_FLOOR).exp_()
+    return e.div_(e.sum(dim, keepdim=True))
