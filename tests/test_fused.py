@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 from scipy.stats import norm
+from tensordict import TensorDict
 
 from netpg_torchrl.graphs import ErdosRenyiGraph, equal_neighbor_weights, graph_from_name
 from netpg_torchrl.modules import (
@@ -18,6 +19,7 @@ from netpg_torchrl.modules.beliefs import paper_parameters
 from netpg_torchrl.objectives.paper_score import paper_score_bl
 from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
+from netpg_torchrl.transforms import belief_error
 
 
 def _tv_star():
@@ -129,13 +131,19 @@ def test_run_metrics_layout_schedule_and_determinism():
 
 def test_update_applies_step_then_consensus_like_slow_loop():
     e = _engine(R=3, seed=5)
-    while not bool(e.finished().all()):
-        e.step()
+    e.play_episodes()
     idx = torch.arange(e.B)
     before = e.parameters().clone()  # [B, N, N, K, 2]
     grad = e.gradients(idx).permute(3, 0, 1, 2)  # [B, N, K, 2]
-    e._update(idx, lambda *a: None)
+    seen = {}
+    e._update(
+        idx, lambda it, idx, *vals: seen.update(zip(("r", "est", "g", "berr", "a", "n"), vals))
+    )
     after = e.parameters()
+    # the engine's belief error and gradient norm are the library's / the paper's
+    lib = belief_error(TensorDict({"theta": after.clone()}, batch_size=after.shape[:3]))
+    torch.testing.assert_close(seen["berr"], torch.where(e.coupled, lib, 0.0))
+    torch.testing.assert_close(seen["g"], grad.square().sum((2, 3)).sqrt().mean(1))
     N = e.N
     w = equal_neighbor_weights(_tv_star().adjacency(0))
     for b in range(e.B):
@@ -220,11 +228,55 @@ def test_run_can_be_called_again_without_reusing_an_old_episode():
     assert not torch.equal(first["return_estimate"], last["return_estimate"])
 
 
-def test_fast_and_stable_sampling_paths_agree():
-    e = _engine(R=50, seed=2)
-    u = torch.rand(e.N, e.L, e.B, generator=torch.Generator().manual_seed(0))
-    assert e._fast_exp
-    fast = e._act(u)
-    e._fast_exp = False
-    stable = e._act(u)
-    assert (fast == stable).float().mean() > 0.999  # identical up to float rounding at ties
+def _reference_actions(theta, inv, u, coupled):
+    """Inverse-CDF sampling of eq. eq_policy in float64, straight from the definition."""
+    th, inv, u = theta.double(), inv.double(), u.double()
+    N = th.shape[0]
+    x = th[:, :, :, 0] + th[:, :, :, 1] * inv.unsqueeze(0).unsqueeze(2)  # [N_h, N_o, K, B]
+    ar = torch.arange(N)
+    own = x[ar, ar]  # [N, K, B]
+    if coupled:
+        mm = torch.stack(
+            [
+                torch.logsumexp(x[i, [j for j in range(N) if j != i]], 0) - math.log(N - 1)
+                for i in range(N)
+            ]
+        )
+        own = own - mm
+    p = torch.softmax(own, 1)
+    cdf = p.cumsum(1)
+    return (cdf < u.unsqueeze(1)).sum(1).clamp_max(N - 1)
+
+
+@pytest.mark.parametrize("coupled", [True, False])
+@pytest.mark.parametrize("std", [1.0, 30.0])
+def test_sampling_tables_and_both_paths_match_the_definition(coupled, std):
+    from netpg_torchrl.trainers.fused_kernels import (
+        FAST_SPAN,
+        others_index,
+        sample_actions,
+        sampling_tables,
+    )
+
+    g = torch.Generator().manual_seed(int(std))
+    B, N = 400, 5
+    theta = std * torch.randn(N, N, N, 2, B, generator=g)
+    inv = torch.rand(N, B, generator=g)
+    u = torch.rand(N, B, generator=g)
+    flags = torch.full((B,), coupled)
+    a_own, b_own, a_oth, b_oth, span = sampling_tables(theta, flags, 1.0)
+    if not coupled:
+        assert (a_oth == 0).all() and (b_oth == 0).all()
+    ref = _reference_actions(theta, inv, u, coupled)
+    oj = others_index(N)
+    stable = sample_actions(inv, u, a_own, b_own, a_oth, b_oth, oj, fast=False)
+    assert (stable == ref).float().mean() > 0.998
+    if not coupled:  # without coupled runs the engine drops the others' tables
+        no_oth = sample_actions(inv, u, a_own, b_own, None, None, oj, fast=False)
+        assert (no_oth == ref).float().mean() > 0.998
+    if std == 1.0:
+        assert float(span.amax()) <= FAST_SPAN  # the one-exp path is valid here ...
+        fast = sample_actions(inv, u, a_own, b_own, a_oth, b_oth, oj, fast=True)
+        assert (fast == ref).float().mean() > 0.998
+    else:
+        assert float(span.amax()) > FAST_SPAN  # ... and would not be here

@@ -4,24 +4,32 @@ Same algorithm as :class:`~netpg_torchrl.trainers.NetPGTrainer` with the
 :class:`~netpg_torchrl.collectors.TwoHorizonCollector` and
 :class:`~netpg_torchrl.objectives.NetPGLoss` (Algorithms ``alg_DFP`` and
 ``alg_est_PG``, eq. ``eq_policy`` heads), written for throughput when many runs
-(configurations x replications) share one CPU:
+(configurations x replications, any mix of estimators) share one CPU core.
 
-* **one batch of runs.** Every run has its own step size ``alpha_0 / t^beta``,
-  coupling flag and communication graph; all runs step together.
-* **no waiting for the slowest horizon.** Each run advances through its own
-  iterations: when all lanes of its episode are done, its gradient step and
-  consensus round are applied (in groups, every ``update_every`` global steps) and
-  it starts its next episode at once. The number of sequential steps follows the
-  mean episode length, not the maximum over runs.
-* **batch-last layout** (``[..., runs]``) so the short reductions over agents and
-  actions vectorise over runs, closed-form scores (:mod:`~netpg_torchrl.objectives.paper_score`)
-  instead of autograd, and no TensorDict / distribution overhead in the inner loop.
-* **only the acting view per step.** Agent ``i`` needs its own view ``z^i_i``
-  (``N^2 K`` work per lane); every holder's view of every agent (``N^3 K``) is only
-  computed at ``s_T1``, once per iteration.
+**Runs and rollout slots.** Each run's iteration needs one to three rollouts (*jobs*):
+the main trajectory (burn-in to ``s_T1``, then ``hat Q``), and for the advantage and
+TD estimators ``hat V(s_T1)`` and ``hat V(s_{T1+1})``. Jobs do not own a lane: they
+queue for a fixed pool of ``slots`` and every global step advances all slots at once
+(:func:`~netpg_torchrl.trainers.fused_kernels.slot_step`). So
 
-Lanes per run (as in the collector): 0 = main trajectory (``hat Q``), 1 = ``hat V(s_T1)``,
-2 = ``hat V(s_{T1+1})``. Randomness comes from one ``torch.Generator``.
+* no slot idles through another job's burn-in or waits for the longest horizon of its
+  run: the pool is kept full from the queue and the work done is the work needed;
+* each run still advances through its own iterations: when all its jobs are in, its
+  gradient step (eq. ``eq_pg``) and consensus round (eq. ``eq_local_update``) are
+  applied and its next main job is queued at once;
+* the queue serves runs with the fewest finished iterations first (value jobs before
+  main jobs), so runs stay close together and the pool does not run dry at the end.
+
+Bookkeeping (harvesting finished jobs, queuing value jobs once a main job passes
+``s_T1``, updates, refilling slots) happens every ``update_every`` global steps.
+
+**Per step**: batch-last layout (``[..., slots]``), pre-shifted sampling tables per
+run (:func:`~netpg_torchrl.trainers.fused_kernels.sampling_tables`; refreshed only
+when a run's parameters change), no ``-inf`` masks and no exponent outside torch's
+fast ``exp`` range, only the acting view ``z^i_i`` (``N^2 K`` work per slot; every
+holder's view of every agent is computed once per iteration, for the score).
+``compile=True`` wraps the step in ``torch.compile``. Randomness comes from one
+``torch.Generator``.
 """
 
 from __future__ import annotations
@@ -35,15 +43,24 @@ from tensordict import TensorDict
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
 from netpg_torchrl.collectors.two_horizon import lanes_for
 from netpg_torchrl.envs.newsvendor import validate_newsvendor_params
-from netpg_torchrl.envs.newsvendor_math import newsvendor_step
 from netpg_torchrl.graphs import CommunicationGraph
 from netpg_torchrl.graphs.weights import weights_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
-from netpg_torchrl.objectives.paper_score import offdiag_neg_inf, paper_score_bl
+from netpg_torchrl.objectives.paper_score import paper_score_bl
 from netpg_torchrl.objectives.schedules import check_beta
-from netpg_torchrl.transforms import belief_error, consensus_mix
+from netpg_torchrl.trainers.fused_kernels import (
+    FAST_SPAN,
+    others_index,
+    sample_actions,
+    sampling_tables,
+    slot_step,
+    update_math,
+)
 
 __all__ = ["FusedRunSpec", "FusedNewsvendorNetPG"]
+
+_ESTIMATOR_CODE = {"q": 0, "advantage": 1, "td": 2}
+_METRIC_NAMES = ("reward", "return_estimate", "grad_norm", "belief_error", "alpha", "env_steps")
 
 
 @dataclass
@@ -57,6 +74,8 @@ class FusedRunSpec:
         beta: step-size decay exponent.
         graph: communication graph (ignored for independent policies).
         weights: weight rule name (``"equal"`` or ``"metropolis"``).
+        estimator: ``"q"``, ``"advantage"`` or ``"td"`` for this configuration; ``None``
+            takes the engine's ``estimator``. One engine can mix estimators.
     """
 
     name: str
@@ -65,6 +84,7 @@ class FusedRunSpec:
     beta: float = 0.5
     graph: CommunicationGraph | None = None
     weights: str = "equal"
+    estimator: str | None = None
 
 
 class FusedNewsvendorNetPG:
@@ -73,13 +93,18 @@ class FusedNewsvendorNetPG:
     Args:
         specs: the configurations.
         n_replications: replications per configuration.
-        estimator: ``"q"``, ``"advantage"`` or ``"td"`` (one per engine).
+        estimator: ``"q"``, ``"advantage"`` or ``"td"``: the default of specs that name none.
         gamma: discount factor.
         n_agents, demand, opportunity_cost, inventory_cost, initial_inventory: the game.
         init_std: ``theta ~ N(0, init_std^2)`` (Section V).
         belief_init: initial beliefs of coupled runs (see ``make_belief_copies``).
         unbiased_scale: multiply by ``1/(1-gamma)`` (see :class:`NetPGLoss`).
-        update_every: apply the pending gradient steps every this many global steps.
+        slots: size of the rollout pool; default one per run. Fewer slots than jobs
+            waiting only queues them (no wasted work); more than the runs can keep busy
+            steps idle slots.
+        update_every: bookkeeping (updates, refills) every this many global steps.
+        compile: wrap the per-step kernel in ``torch.compile`` (needs a C++ compiler;
+            the first steps then take a few seconds to compile).
         seed: seeds the engine's generator.
     """
 
@@ -98,7 +123,9 @@ class FusedNewsvendorNetPG:
         init_std: float = 0.3,
         belief_init: BeliefInit = "independent",
         unbiased_scale: bool = True,
+        slots: int | None = None,
         update_every: int = 4,
+        compile: bool = False,
         seed: int = 0,
         dtype: torch.dtype = torch.float32,
     ):
@@ -116,15 +143,18 @@ class FusedNewsvendorNetPG:
             raise ValueError(f"n_replications={n_replications} must be >= 1.")
         if update_every < 1:
             raise ValueError(f"update_every={update_every} must be >= 1.")
+        if slots is not None and slots < 1:
+            raise ValueError(f"slots={slots} must be >= 1 (or None: one per run).")
+        lanes_for(estimator)  # validates the default estimator
         self.specs = list(specs)
         self.R = int(n_replications)
         self.estimator = estimator
-        self.L = lanes_for(estimator)
         self.gamma = check_gamma(gamma)
         self.N = n_agents
         self.K = n_agents
         self.D, self.c_o, self.c_s = float(demand), float(opportunity_cost), float(inventory_cost)
         self.s0 = float(initial_inventory)
+        self.s_max = max(self.D, self.s0)  # inventories stay in [0, max(D, s_0)]
         self.scale = 1.0 / (1.0 - self.gamma) if unbiased_scale else 1.0
         self.update_every = int(update_every)
         self.dtype = dtype
@@ -141,10 +171,18 @@ class FusedNewsvendorNetPG:
                 raise ValueError(f"spec {s.name!r}: a coupled run needs a communication graph.")
             if s.graph is not None and s.graph.n_agents != N:
                 raise ValueError(f"spec {s.name!r}: graph has {s.graph.n_agents} agents, not {N}.")
+            if s.estimator is not None:
+                try:
+                    lanes_for(s.estimator)
+                except ValueError as err:
+                    raise ValueError(f"spec {s.name!r}: {err}") from None
         rep = lambda v, dt: torch.tensor(v, dtype=dt).repeat_interleave(R)  # noqa: E731
         self.coupled = rep([s.coupled for s in self.specs], torch.bool)
         self.alpha0 = rep([s.alpha0 for s in self.specs], torch.float64)
         self.beta = rep([s.beta for s in self.specs], torch.float64)
+        self.est = rep([_ESTIMATOR_CODE[s.estimator or estimator] for s in self.specs], torch.int64)
+        self.n_jobs = self.est + 1  # q: main only; advantage: + V(s_T1); td: + V(s_T1+1)
+        self.L = int(self.n_jobs.max())
         self.period, self.w_table = self._weight_tables()
 
         # ---- parameters (standard layout first, then batch-last [N, N, K, 2, B])
@@ -154,26 +192,52 @@ class FusedNewsvendorNetPG:
         cpl = self.coupled.view(B, 1, 1, 1, 1)
         th = torch.where(cpl, copies["theta"], exact["theta"])
         self.theta = th.permute(1, 2, 3, 4, 0).contiguous()
-        self._mask = offdiag_neg_inf(N, dtype=dtype).view(N, N, 1, 1, 1)
-        self._log_nm1 = math.log(N - 1)
-        self._offdiag = (~torch.eye(N, dtype=torch.bool)).to(dtype).view(N, N, 1, 1, 1)
-        self._fast_exp = self._logit_bound() < self._EXP_SAFE
+        self._oj = others_index(N)
+        self._any_coupled = bool(self.coupled.any())
+        self._tables = list(sampling_tables(self.theta, self.coupled, self.s_max))
+        # gamma^(k/2) for k = 0, 1, ...: long enough that the last entries are 0 in float32
+        n_disc = math.ceil(2 * 110.0 / -math.log(self.gamma)) + 1
+        k = torch.arange(n_disc, dtype=torch.float64)
+        self._disc = torch.exp(k * (0.5 * math.log(self.gamma))).to(dtype)
 
-        # ---- episode state
-        self.inv = torch.empty(N, self.L, B, dtype=dtype)
-        self.phase = torch.empty(self.L, B, dtype=torch.int64)
-        self.k = torch.empty(self.L, B, dtype=torch.int64)  # steps since lane start (<0: idle)
-        self.H = torch.empty(self.L, B, dtype=torch.int64)
-        self.acc = torch.zeros(self.L, B, dtype=torch.float64)
-        self.t = torch.zeros(B, dtype=torch.int64)
-        self.T1 = torch.zeros(B, dtype=torch.int64)
+        # ---- run state: need = jobs still out in the current iteration (-1: idle)
+        self.it = torch.zeros(B, dtype=torch.int64)
+        self.need = torch.full((B,), -1, dtype=torch.int64)
+        self.pending = torch.zeros(3, B, dtype=torch.bool)  # [job kind, run] waiting for a slot
+        self.res = torch.zeros(3, B, dtype=dtype)  # sums of the main, V(s_T1), V(s_T1+1) jobs
         self.sT1 = torch.zeros(N, B, dtype=dtype)
         self.aT1 = torch.zeros(N, B, dtype=torch.int64)
-        self.rT1 = torch.zeros(B, dtype=torch.float64)
-        self.it = torch.zeros(B, dtype=torch.int64)
-        self._start_episodes(torch.arange(B))
+        self.rT1 = torch.zeros(B, dtype=dtype)
+        self.v_inv = torch.zeros(N, 2, B, dtype=dtype)  # start states of the value jobs
+        self.v_phase = torch.zeros(2, B, dtype=torch.int64)
+        self.run_steps = torch.zeros(B, dtype=torch.int64)  # env steps of the current iteration
+
+        # ---- slot state
+        P = self.P = int(slots) if slots is not None else B
+        self.s_inv = torch.zeros(N, P, dtype=dtype)
+        self.s_phase = torch.zeros(P, dtype=torch.int64)
+        self.s_k = torch.zeros(P, dtype=torch.int64)
+        self.s_H = torch.zeros(P, dtype=torch.int64)
+        self.s_len = torch.zeros(P, dtype=torch.int64)
+        self.s_acc = torch.zeros(P, dtype=dtype)
+        self.s_active = torch.zeros(P, dtype=torch.bool)
+        self.s_main = torch.zeros(P, dtype=torch.bool)
+        self.s_spawned = torch.ones(P, dtype=torch.bool)
+        self.s_run = torch.full((P,), -1, dtype=torch.int64)
+        self.s_kind = torch.zeros(P, dtype=torch.int64)
+        self.s_sT1 = torch.zeros(N, P, dtype=dtype)
+        self.s_pT1 = torch.zeros(P, dtype=torch.int64)
+        self.s_aT1 = torch.zeros(N, P, dtype=torch.int64)
+        self.s_rT1 = torch.zeros(P, dtype=dtype)
+        self.s_next = torch.zeros(N, P, dtype=dtype)  # s_{T1+1}
+        self.s_span = torch.zeros(P, dtype=dtype)  # slope span of the slot's run (0: free)
+        self.s_tables = [torch.zeros(*t.shape[:-1], P, dtype=dtype) for t in self._tables[:4]]
+        self._fast = True
+        self._step_fn = torch.compile(slot_step, dynamic=False) if compile else slot_step
+        self._update_fn = torch.compile(update_math, dynamic=True) if compile else update_math
         self.global_steps = 0
-        self.lane_steps = 0
+        self.slot_steps = 0  # slot-steps computed (global steps x slots)
+        self.lane_steps = 0  # env steps that jobs used (what the algorithm needs)
 
     # ------------------------------------------------------------------ set-up
     def _weight_tables(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -201,115 +265,159 @@ class FusedNewsvendorNetPG:
         per_run = torch.tensor(periods).repeat_interleave(R)
         return per_run, table.repeat_interleave(R, dim=-1)
 
-    def _start_episodes(self, idx: torch.Tensor) -> None:
-        """Reset the runs ``idx`` to ``s_0`` and draw their horizons (Algorithm ``alg_est_PG``)."""
-        n = idx.numel()
-        if n == 0:
-            return
-        self.inv[:, :, idx] = self.s0
-        self.phase[:, idx] = 0
-        self.t[idx] = 0
-        self.T1[idx] = sample_geometric(self.gamma, (n,), generator=self.g)
-        self.H[:, idx] = sample_geometric(self.gamma**0.5, (self.L, n), generator=self.g)
-        self.k[:, idx] = -1
-        self.acc[:, idx] = 0.0
+    # ------------------------------------------------------------------ jobs and slots
+    def _begin(self, idx: torch.Tensor) -> None:
+        """Queue a fresh iteration (its main job) for the runs ``idx``."""
+        self.pending[0, idx] = True
+        self.need[idx] = self.n_jobs[idx]
+        self.run_steps[idx] = 0
 
-    # ------------------------------------------------------------------ the loop
-    #: |x| below which exp(x) is computed without max-subtraction (exp(40) ~ 2e17, exp(-40) ~ 4e-18:
-    #: far from float32 overflow and underflow even summed over agents).
-    _EXP_SAFE = 40.0
+    def _assign(self, sl: torch.Tensor, kinds: torch.Tensor, runs: torch.Tensor) -> None:
+        """Start jobs ``(kinds, runs)`` in the free slots ``sl`` (Algorithm ``alg_est_PG``):
+        a main job from ``s_0`` with ``T1 ~ Geom(1-gamma)``; a value job from its saved
+        start state; each with a fresh ``T2 ~ Geom(1-gamma^1/2)``."""
+        m = sl.numel()
+        main = kinds == 0
+        T1 = sample_geometric(self.gamma, (m,), generator=self.g)
+        H = sample_geometric(self.gamma**0.5, (m,), generator=self.g)
+        vi = (kinds - 1).clamp_min(0)
+        self.s_inv[:, sl] = torch.where(main, self.s0, self.v_inv[:, vi, runs])
+        self.s_phase[sl] = torch.where(main, 0, self.v_phase[vi, runs])
+        self.s_k[sl] = torch.where(main, -T1, 0)
+        self.s_H[sl] = H
+        self.s_len[sl] = H + 1 + torch.where(main, T1, 0)
+        self.s_acc[sl] = 0.0
+        self.s_active[sl] = True
+        self.s_main[sl] = main
+        self.s_spawned[sl] = ~main
+        self.s_run[sl] = runs
+        self.s_kind[sl] = kinds
+        for dst, src in zip(self.s_tables, self._tables):
+            dst[..., sl] = src[..., runs]
+        self.s_span[sl] = self._tables[4][runs]
 
-    def _logit_bound(self) -> float:
-        """max |x^i_j(k)| over all runs and states: inventories never exceed max(D, s_0)."""
-        s_max = max(self.D, self.s0)
-        return float((self.theta[:, :, :, 0].abs() + s_max * self.theta[:, :, :, 1].abs()).amax())
+    def _service(self, record, *, updates: bool) -> None:
+        """Bookkeeping between steps: queue value jobs of main jobs past ``s_T1``, harvest
+        finished jobs, update runs whose jobs are all in (when ``updates``), refill slots."""
+        occupied = self.s_run >= 0
+        # value jobs start from s_T1 and s_T1+1 (recomputed from the recorded s_T1, a_T1)
+        spawn = occupied & self.s_main & (self.s_k > 0) & ~self.s_spawned
+        if bool(spawn.any()):
+            idx = spawn.nonzero().squeeze(1)
+            runs = self.s_run[idx]
+            s, p = self.s_sT1[:, idx], self.s_pT1[idx]
+            self.sT1[:, runs], self.aT1[:, runs] = s, self.s_aT1[:, idx]
+            self.rT1[runs] = self.s_rT1[idx]
+            self.v_inv[:, 0, runs], self.v_phase[0, runs] = s, p
+            self.v_inv[:, 1, runs] = self.s_next[:, idx]
+            self.v_phase[1, runs] = torch.remainder(p + 1, self.N)
+            est = self.est[runs]
+            self.pending[1, runs] = est >= 1
+            self.pending[2, runs] = est == 2
+            self.s_spawned[idx] = True
+        done = occupied & ~self.s_active
+        if bool(done.any()):
+            idx = done.nonzero().squeeze(1)
+            runs = self.s_run[idx]
+            self.res[self.s_kind[idx], runs] = self.s_acc[idx]
+            self.need.index_add_(0, runs, torch.full_like(runs, -1))
+            self.run_steps.index_add_(0, runs, self.s_len[idx])
+            self.lane_steps += int(self.s_len[idx].sum())
+            self.s_run[idx] = -1
+            self.s_span[idx] = 0.0
+        if updates:
+            ready = (self.need == 0).nonzero().squeeze(1)
+            if ready.numel():
+                self._update(ready, record)
+                more = ready[self.it[ready] < self._target[ready]]
+                self.need[ready] = -1
+                self._begin(more)
+        free = (self.s_run < 0).nonzero().squeeze(1)
+        if free.numel() and bool(self.pending.any()):
+            kinds, runs = self.pending.nonzero(as_tuple=True)
+            # fewest finished iterations first; within one, value jobs before main jobs
+            order = (self.it[runs] * 4 + (2 - kinds)).argsort(stable=True)[: free.numel()]
+            kinds, runs = kinds[order], runs[order]
+            self.pending[kinds, runs] = False
+            self._assign(free[: order.numel()], kinds, runs)
+        self._fast = bool(self.s_span.amax() <= FAST_SPAN)
 
     def _act(self, u: torch.Tensor) -> torch.Tensor:
-        """Every lane's joint action under each agent's own copies: ``[N, L, B]``.
+        """Every slot's joint action ``[N, P]`` from uniforms ``u [N, P]`` (no state change)."""
+        a_own, b_own, a_oth, b_oth = self.s_tables
+        if not self._any_coupled:
+            a_oth = b_oth = None
+        return sample_actions(self.s_inv, u, a_own, b_own, a_oth, b_oth, self._oj, fast=self._fast)
 
-        Inverse-CDF sampling on unnormalised weights ``exp(z^i_i)``. While every logit
-        is small (:meth:`_logit_bound`) the weights are ``exp(x_ii) (N-1) / sum_{j != i}
-        exp(x_ij)`` directly (one exp per entry); otherwise the stable log-sum-exp
-        path with max-subtraction is used. Both sample the same distribution.
-        """
-        th = self.theta.unsqueeze(4)  # [N, N, K, 2, 1, B]
-        s = self.inv.unsqueeze(0).unsqueeze(2)  # [1, N_o, 1, L, B]
-        x = torch.addcmul(th[:, :, :, 0], th[:, :, :, 1], s)  # [N_h, N_o, K, L, B]
-        idx = torch.arange(self.N)
-        if self._fast_exp:
-            e = x.exp_()
-            own = e[idx, idx]  # exp(x^i_i), [N, K, L, B]
-            others = (e * self._offdiag).sum(1)  # sum_{j != i} exp(x^i_j)
-            w = torch.where(self.coupled, own / others, own)  # the constant N-1 cancels
-        else:
-            z = x[idx, idx]
-            xm = x + self._mask
-            m = xm.amax(1, keepdim=True)
-            lse = (xm - m).exp_().sum(1).log_().add_(m.squeeze(1)).sub_(self._log_nm1)
-            z = torch.where(self.coupled, z - lse, z)
-            w = (z - z.amax(1, keepdim=True)).exp_()
-        cdf = w.cumsum(1)  # [N, K, L, B]
-        thresh = u * cdf[:, -1]
-        a = (cdf < thresh.unsqueeze(1)).sum(1)
-        return a.clamp_max_(self.K - 1)
-
-    def _env_step(self, a: torch.Tensor) -> torch.Tensor:
-        """eq. ``eq_inv_dy`` and the reward (:func:`newsvendor_step`) on the batch-last
-        state; returns the common reward ``[L, B]``."""
-        r, inv, self.phase = newsvendor_step(
-            self.inv.movedim(0, -1),
-            self.phase,
-            a.movedim(0, -1),
+    def step(self) -> None:
+        """One global step of every slot."""
+        u = torch.rand(self.N, self.P, generator=self.g, dtype=self.dtype)
+        a_own, b_own, a_oth, b_oth = self.s_tables
+        if not self._any_coupled:
+            a_oth = b_oth = None
+        (
+            self.s_inv,
+            self.s_phase,
+            self.s_k,
+            self.s_acc,
+            self.s_active,
+            self.s_sT1,
+            self.s_pT1,
+            self.s_aT1,
+            self.s_rT1,
+            self.s_next,
+        ) = self._step_fn(
+            self.s_inv,
+            self.s_phase,
+            self.s_k,
+            self.s_H,
+            self.s_acc,
+            self.s_active,
+            self.s_main,
+            self.s_sT1,
+            self.s_pT1,
+            self.s_aT1,
+            self.s_rT1,
+            self.s_next,
+            u,
+            a_own,
+            b_own,
+            a_oth,
+            b_oth,
+            self._oj,
+            self._disc,
+            fast=self._fast,
             demand=self.D,
             opportunity_cost=self.c_o,
             inventory_cost=self.c_s,
         )
-        self.inv = inv.movedim(-1, 0)
-        return r
-
-    def step(self) -> None:
-        """One global step of every lane of every run."""
-        t, T1 = self.t, self.T1
-        # value lanes restart from the main lane's state: lane 1 at T1, lane 2 at T1 + 1
-        if self.L > 1:
-            for lane, off in ((1, 0), (2, 1))[: self.L - 1]:
-                hit = t == T1 + off
-                self.inv[:, lane] = torch.where(hit, self.inv[:, 0], self.inv[:, lane])
-                self.phase[lane] = torch.where(hit, self.phase[0], self.phase[lane])
-                self.k[lane] = torch.where(hit, 0, self.k[lane])
-        self.k[0] = t - T1
-        u = torch.rand(self.N, self.L, self.B, generator=self.g, dtype=self.dtype)
-        a = self._act(u)
-        at_t1 = t == T1
-        self.sT1 = torch.where(at_t1, self.inv[:, 0], self.sT1)
-        self.aT1 = torch.where(at_t1, a[:, 0], self.aT1)
-        r = self._env_step(a).to(torch.float64)
-        live = (self.k >= 0) & (self.k <= self.H)
-        w = torch.exp(self.k.clamp_min(0).to(torch.float64) * (0.5 * math.log(self.gamma)))
-        self.acc += torch.where(live, w * r, 0.0)
-        self.rT1 = torch.where(at_t1, r[0], self.rT1)
-        started = self.k >= 0
-        self.k = torch.where(started, self.k + 1, self.k)
-        self.t = t + 1
         self.global_steps += 1
-        self.lane_steps += self.L * self.B
+        self.slot_steps += self.P
 
-    def finished(self) -> torch.Tensor:
-        """Runs whose every lane has summed its full second horizon."""
-        return (self.k > self.H).all(0)
+    def _drive(self, record, *, updates: bool, until) -> None:
+        self._service(record, updates=updates)
+        while not until():
+            for _ in range(self.update_every):
+                self.step()
+            self._service(record, updates=updates)
 
+    def play_episodes(self) -> None:
+        """Plays one episode (all jobs) for every idle run, without updating anything."""
+        self._target = self.it.clone()
+        self._begin((self.need < 0).nonzero().squeeze(1))
+        self._drive(None, updates=False, until=lambda: bool((self.need == 0).all()))
+
+    # ------------------------------------------------------------------ estimates
     def _estimate(self, idx: torch.Tensor) -> torch.Tensor:
-        q = self.acc[0, idx]
-        if self.estimator == "q":
-            return q
-        v = self.acc[1, idx]
-        if self.estimator == "advantage":
-            return q - v
-        return self.rT1[idx] + self.gamma * self.acc[2, idx] - v
+        """``hat R`` of Algorithm ``alg_est_PG`` for each run's estimator."""
+        q, v1, v2 = self.res[0, idx], self.res[1, idx], self.res[2, idx]
+        est = self.est[idx]
+        td = self.rT1[idx] + self.gamma * v2 - v1
+        return torch.where(est == 0, q, torch.where(est == 1, q - v1, td))
 
     def gradients(self, idx: torch.Tensor) -> torch.Tensor:
         """``hat(nabla)_i u_i`` (eq. ``eq_def_sg``, times ``1/(1-gamma)`` when
-        ``unbiased_scale``) of the finished runs ``idx``: ``[N, K, 2, F]``."""
+        ``unbiased_scale``) of the runs ``idx`` whose jobs are all in: ``[N, K, 2, F]``."""
         theta = self.theta[..., idx]
         r_hat = self._estimate(idx)
         score = paper_score_bl(theta, self.sT1[:, idx], self.aT1[:, idx], self.coupled[idx])
@@ -318,32 +426,34 @@ class FusedNewsvendorNetPG:
     def collect_gradients(self) -> torch.Tensor:
         """Plays one episode for every run and returns its gradient, ``[B, N, K, 2]``,
         without updating anything (for tests and diagnostics)."""
-        while not bool(self.finished().all()):
-            self.step()
-        return self.gradients(torch.arange(self.B)).permute(3, 0, 1, 2)
+        self.play_episodes()
+        grads = self.gradients(torch.arange(self.B)).permute(3, 0, 1, 2)
+        self.need.fill_(-1)
+        return grads
 
     def _update(self, idx: torch.Tensor, record) -> None:
-        """Gradient step (eq. ``eq_pg``) and consensus (eq. ``eq_local_update``) for runs ``idx``."""
-        N = self.N
-        grad = self.gradients(idx)  # [N, K, 2, F]
-        theta = self.theta[..., idx]  # [N, N, K, 2, F] (a copy)
+        """Gradient step (eq. ``eq_pg``) and consensus (eq. ``eq_local_update``) for runs
+        ``idx`` (:func:`~netpg_torchrl.trainers.fused_kernels.update_math`)."""
         it = self.it[idx]
         alpha = (self.alpha0[idx] / (it + 1).to(torch.float64) ** self.beta[idx]).to(self.dtype)
-        ar = torch.arange(N)
-        theta[ar, ar] += alpha * grad
-        # consensus (eq. eq_local_update, owners pinned) and belief error, with the
-        # library's own functions on the standard layout [F, N, N, K, 2]
-        step = torch.remainder(it, self.period[idx])
-        w = self.w_table[step, :, :, idx]  # [F, N, N]
-        mixed = consensus_mix(theta.permute(4, 0, 1, 2, 3), w, param_ndim=2)
-        self.theta[..., idx] = mixed.permute(1, 2, 3, 4, 0)
-        self._fast_exp = self._logit_bound() < self._EXP_SAFE
-        berr = belief_error(TensorDict({"theta": mixed}, batch_size=mixed.shape[:3]))
-        # independent learners keep no beliefs: their belief error is reported as 0
-        berr = torch.where(self.coupled[idx], berr.to(self.dtype), 0.0)
-        gnorm = grad.pow(2).sum((1, 2)).sqrt().mean(0)
-        env_steps = (self.L * self.t[idx]).to(self.dtype)  # lane-steps this run's iteration took
-        record(it, idx, self.acc[0, idx], self._estimate(idx), gnorm, berr, alpha, env_steps)
+        w = self.w_table[torch.remainder(it, self.period[idx]), :, :, idx]  # [F, N, N]
+        r_hat = self._estimate(idx)
+        theta, *tables, gnorm, berr = self._update_fn(
+            self.theta[..., idx],
+            self.sT1[:, idx],
+            self.aT1[:, idx],
+            self.coupled[idx],
+            r_hat,
+            alpha,
+            w,
+            scale=self.scale,
+            s_max=self.s_max,
+        )
+        self.theta[..., idx] = theta
+        for dst, src in zip(self._tables, tables):
+            dst[..., idx] = src
+        if record is not None:
+            record(it, idx, self.res[0, idx], r_hat, gnorm, berr, alpha, self.run_steps[idx])
         self.it[idx] = it + 1
 
     def set_parameters(self, theta: torch.Tensor) -> None:
@@ -353,59 +463,47 @@ class FusedNewsvendorNetPG:
             raise ValueError(
                 f"theta has shape {tuple(theta.shape)}; expected {expected} (runs, holder, owner, K, 2)."
             )
+        if bool((self.need >= 0).any()):
+            raise RuntimeError("set_parameters() needs every run idle (between run() calls).")
         self.theta = theta.to(self.dtype).permute(1, 2, 3, 4, 0).contiguous()
-        self._fast_exp = self._logit_bound() < self._EXP_SAFE
+        self._tables = list(sampling_tables(self.theta, self.coupled, self.s_max))
 
     def parameters(self) -> torch.Tensor:
         """The copies in the standard layout ``[B, N_holder, N_owner, K, 2]``."""
         return self.theta.permute(4, 0, 1, 2, 3)
 
     def run(self, n_iterations: int, *, progress: bool = False) -> TensorDict:
-        """Runs every run for ``n_iterations`` iterations.
+        """Runs every run for ``n_iterations`` more iterations, each from a fresh episode.
 
         Returns a TensorDict with batch ``[n_iterations, n_configs, R]`` and the
-        metrics of :data:`netpg_torchrl.trainers.METRICS` (``reward``,
-        ``return_estimate``, ``grad_norm``, ``belief_error``, ``alpha``, ``env_steps``:
-        the lane-steps stepped for the run while that iteration's episode was open).
+        metrics of :data:`netpg_torchrl.trainers.METRICS` (``reward``: the main job's
+        ``sum gamma^(k/2) r`` from ``s_T1``; ``return_estimate``: ``hat R``; ``grad_norm``,
+        ``belief_error``, ``alpha``; ``env_steps``: the env steps that iteration's jobs took).
         """
         if n_iterations < 1:
             raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
         T, B = int(n_iterations), self.B
-        names = ("reward", "return_estimate", "grad_norm", "belief_error", "alpha", "env_steps")
-        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in names}
-        target = self.it + T
-
-        def record(it, idx, *values):
-            row = it - (target[idx] - T)
-            for key, val in zip(names, values):
-                out[key][row, idx] = val.to(torch.float64)
-
+        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in _METRIC_NAMES}
+        self._target = self.it + T
+        first = self.it.clone()
         bar = None
         if progress:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=T * B, desc="NetPG (fused)", unit="run-it")
-        done_before = 0
-        while True:
-            self.step()
-            if self.global_steps % self.update_every == 0:
-                ready = self.finished() & (self.it < target)
-                idx = ready.nonzero().squeeze(-1)
-                if idx.numel():
-                    self._update(idx, record)
-                    # every updated run starts a fresh episode, also one that reached its
-                    # target: a later run() call must not re-apply this episode's gradient
-                    self._start_episodes(idx)
-                    if bar is not None:
-                        done = int((self.it - (target - T)).sum())
-                        bar.update(done - done_before)
-                        done_before = done
-                if bool((self.it >= target).all()):
-                    break
+
+        def record(it, idx, *values):
+            row = it - first[idx]
+            for key, val in zip(_METRIC_NAMES, values):
+                out[key][row, idx] = val.to(torch.float64)
+            if bar is not None:
+                bar.update(idx.numel())
+
+        self._begin((self.need < 0).nonzero().squeeze(1))
+        self._drive(record, updates=True, until=lambda: bool((self.need < 0).all()))
         if bar is not None:
             bar.close()
         C = len(self.specs)
-        td = TensorDict(
+        return TensorDict(
             {k: v.view(T, C, self.R) for k, v in out.items()}, batch_size=[T, C, self.R]
         )
-        return td
