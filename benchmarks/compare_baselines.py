@@ -316,38 +316,20 @@ def nv_evaluate_copies(theta: torch.Tensor, coupled: bool, budget: EnvBudget) ->
 
 
 class FusedDriver:
-    """Runs a fused engine chunk by chunk with exact per-run env-step accounting.
+    """Runs a fused engine chunk by chunk and counts each run's env steps.
 
-    Replicates :meth:`FusedNewsvendorNetPG.run`, but (i) starts a fresh episode for every
-    run at the start of each later chunk (``run()`` leaves finished runs idle, and a
-    second ``run()`` call would re-apply their last, stale gradient), and (ii) counts per
-    run ``lanes x`` the global steps during which that run's episode was still running.
+    :meth:`FusedNewsvendorNetPG.run` starts every chunk from fresh episodes and reports
+    per iteration the env steps its rollouts took (``env_steps``), so the count per run
+    is exact: every env transition the algorithm used, and nothing else.
     """
 
     def __init__(self, engine: FusedNewsvendorNetPG):
         self.e = engine
         self.steps = torch.zeros(engine.B, dtype=torch.float64)
-        self._first = True
 
     def advance(self, n_iterations: int) -> None:
-        e = self.e
-        if not self._first:
-            e._start_episodes(torch.arange(e.B))
-        self._first = False
-        target = e.it + n_iterations
-        noop = lambda *a: None  # noqa: E731
-        while True:
-            running = ~e.finished() & (e.it < target)
-            e.step()
-            self.steps += e.L * running.to(torch.float64)
-            if e.global_steps % e.update_every == 0:
-                idx = (e.finished() & (e.it < target)).nonzero().squeeze(-1)
-                if idx.numel():
-                    e._update(idx, noop)
-                    more = idx[e.it[idx] < target[idx]]
-                    e._start_episodes(more)
-                if bool((e.it >= target).all()):
-                    return
+        metrics = self.e.run(n_iterations)
+        self.steps += metrics["env_steps"].sum(0).reshape(-1)
 
 
 def run_netpg_newsvendor(job: dict) -> dict:

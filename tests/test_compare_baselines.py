@@ -78,12 +78,12 @@ def test_fused_driver_counts_steps_and_never_reuses_a_stale_episode(cb):
     drv = cb.FusedDriver(eng)
     drv.advance(3)
     first = drv.steps.clone()
-    assert bool((first > 0).all()) and bool((first % eng.L == 0).all())
-    gs = eng.global_steps
+    # each iteration of the advantage estimator takes at least 2 env steps (T1 = T2 = 0)
+    assert bool((first >= 3 * 2).all())
     drv.advance(1)
     assert eng.it.tolist() == [4, 4]
-    # a fresh episode was played: at least one full step per lane, not a re-applied old one
-    assert bool((drv.steps > first).all())
-    assert eng.global_steps - gs >= 1
-    assert float(drv.steps.max()) <= eng.lane_steps / eng.B  # never more than the engine stepped
+    # a fresh episode was played: at least one step per rollout, not a re-applied old one
+    assert bool((drv.steps >= first + 2).all())
+    assert float(drv.steps.sum()) == eng.lane_steps  # exactly the env steps the engine's jobs took
+    assert eng.lane_steps <= eng.slot_steps
     assert torch.isfinite(eng.parameters()).all()
