@@ -14,7 +14,15 @@ T_f=2000, theta ~ N(0, 0.3^2), alpha_t = alpha_0 / sqrt(t).
   advantage estimator across topologies.
 * Figure 3: reward and gradient norm for complete, static ring, static star,
   time-varying ring and time-varying star, with the advantage estimator and the
-  alpha_0 chosen for it in Figure 1 (a second stage, after Figure 1's selection).
+  alpha_0 chosen for it in Figure 1. The four extra topologies run beside Figure 1
+  for each candidate alpha_0 (so nothing waits for Figure 1's selection); only the
+  selected alpha_0's runs enter the figures, the others' finals are listed in
+  summary.json under ``fig3_unselected_alpha0``.
+
+Speed: all configurations share one fused engine per process
+(:class:`~netpg_torchrl.trainers.fused.FusedNewsvendorNetPG`: a pool of rollout
+slots fed from a queue, any mix of estimators), compiled with ``torch.compile``
+unless ``--no-compile``.
 
 Step-size units: by default the gradients are the literal eq. ``eq_def_sg`` (no
 ``1/(1-gamma)`` factor), so that the grid alpha_0 in {10, 1, 0.1} is the paper's grid;
@@ -72,22 +80,30 @@ def band(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
 
 
 def run_group(job: dict) -> dict:
-    """Runs one fused engine (one estimator, several configurations) in this process."""
+    """Runs one fused engine (a mix of configurations and estimators) in this process."""
     torch.set_num_threads(1)
     specs = []
     for c in job["configs"]:
         graph = graph_from_name(c["topology"], job["n_agents"], period=5) if c["coupled"] else None
         specs.append(
-            FusedRunSpec(c["name"], coupled=c["coupled"], alpha0=c["alpha0"], beta=0.5, graph=graph)
+            FusedRunSpec(
+                c["name"],
+                coupled=c["coupled"],
+                alpha0=c["alpha0"],
+                beta=0.5,
+                graph=graph,
+                estimator=c["estimator"],
+            )
         )
     engine = FusedNewsvendorNetPG(
         specs,
         n_replications=job["R"],
-        estimator=job["estimator"],
         gamma=0.95,
         n_agents=job["n_agents"],
         seed=job["seed"],
         unbiased_scale=job["unbiased_scale"],
+        update_every=8,
+        compile=job["compile"],
     )
     t0 = time.perf_counter()
     metrics = engine.run(job["T"])
@@ -99,10 +115,13 @@ def run_group(job: dict) -> dict:
     return {
         "results": out,
         "wall_s": wall,
+        "configs": len(job["configs"]),
+        "estimators": sorted({c["estimator"] for c in job["configs"]}),
+        "runs": engine.B,
+        "slots": engine.P,
         "global_steps": engine.global_steps,
         "lane_steps": engine.lane_steps,
-        "estimator": job["estimator"],
-        "runs": engine.B,
+        "slot_steps": engine.slot_steps,
     }
 
 
@@ -129,30 +148,46 @@ def final_value(series: torch.Tensor) -> torch.Tensor:
     return ema(series)[-1]
 
 
-def schedule(jobs: list[dict], processes: int) -> list[list[dict]]:
-    """Greedy longest-first packing of engines onto processes (cost ~ runs x lanes)."""
-    lanes = {"q": 1, "advantage": 2, "td": 3}
-    cost = lambda j: len(j["configs"]) * lanes[j["estimator"]]  # noqa: E731
+#: expected env steps per iteration: T1 + 1 + T2 per rollout (E T1 = 19, E T2 ~ 39)
+WORK = {"q": 59.0, "advantage": 99.0, "td": 139.0}
+
+
+def schedule(configs: list[dict], processes: int) -> list[list[dict]]:
+    """Greedy longest-first packing of configurations onto processes, by expected work
+    (env steps per iteration; independent policies skip the mellowmax, about 0.6x)."""
+    cost = lambda c: WORK[c["estimator"]] * (1.0 if c["coupled"] else 0.6)  # noqa: E731
     bins = [[] for _ in range(processes)]
-    load = [0] * processes
-    for j in sorted(jobs, key=cost, reverse=True):
+    load = [0.0] * processes
+    for c in sorted(configs, key=cost, reverse=True):
         i = load.index(min(load))
-        bins[i].append(j)
-        load[i] += cost(j)
+        bins[i].append(c)
+        load[i] += cost(c)
     return [b for b in bins if b]
 
 
-def run_bins(bins: list[list[dict]]) -> list[dict]:
-    if len(bins) == 1:
-        return [run_group(j) for j in bins[0]]
+def run_jobs(jobs: list[dict]) -> list[dict]:
+    if len(jobs) == 1:
+        return [run_group(jobs[0])]
     ctx = mp.get_context("spawn")
-    with ctx.Pool(len(bins)) as pool:
-        nested = pool.map(_run_bin, bins)
-    return [r for rs in nested for r in rs]
+    with ctx.Pool(len(jobs)) as pool:
+        return pool.map(run_group, jobs)
 
 
-def _run_bin(jobs: list[dict]) -> list[dict]:
-    return [run_group(j) for j in jobs]
+def fig3_configs(alphas) -> list[dict]:
+    """Figure 3's other topologies (advantage, coupled) for each candidate alpha_0."""
+    return [
+        {
+            "name": f"coupled-advantage-{t}-a{a:g}",
+            "coupled": True,
+            "alpha0": a,
+            "topology": t,
+            "estimator": "advantage",
+            "policy": "coupled",
+        }
+        for a in alphas
+        for t in TOPOLOGIES
+        if t != "tv_star"
+    ]
 
 
 def summarize(results: dict, T: int) -> dict:
@@ -371,6 +406,11 @@ def main(argv=None) -> dict:
         "--quick", action="store_true", help="3 replications x 20 iterations, one process"
     )
     p.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="run the engine eagerly (no torch.compile; slower, no C++ compiler needed)",
+    )
+    p.add_argument(
         "--table-only",
         action="store_true",
         help="rewrite claims.md from --out/summary.json and exit",
@@ -385,6 +425,7 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     if args.quick:
         args.replications, args.iterations, args.processes = 3, 20, 1
+        args.no_compile = True
     if args.table_only:
         doc = json.loads((args.out / "summary.json").read_text())
         write_claims_md(doc, args.out / "claims.md")
@@ -396,34 +437,25 @@ def main(argv=None) -> dict:
     R, T, N = args.replications, args.iterations, 5
     t_start = time.perf_counter()
 
-    # ---- stage 1: Figure 1 (also feeds Figure 2 left)
+    # ---- one stage: Figure 1's 18 configurations, and Figure 3's other topologies for
+    # every candidate alpha_0 (only the one Figure 1 selects for coupled advantage is
+    # used: the same selection as running them after Figure 1, without the second wait)
     groups = fig1_configs()
+    configs = [c for cfgs in groups.values() for c in cfgs]
+    if 3 in figs or 2 in figs:
+        configs += fig3_configs(ALPHAS)
+    common = {"R": R, "T": T, "n_agents": N, "unbiased_scale": args.unbiased_scale}
     jobs = [
-        {
-            "configs": cfgs,
-            "estimator": est,
-            "R": R,
-            "T": T,
-            "n_agents": N,
-            "seed": args.seed * 100 + i,
-            "unbiased_scale": args.unbiased_scale,
-        }
-        for i, (est, cfgs) in enumerate(groups.items())
+        {"configs": cfgs, "seed": args.seed * 100 + i, "compile": not args.no_compile, **common}
+        for i, cfgs in enumerate(schedule(configs, args.processes))
     ]
-    stage1 = run_bins(schedule(jobs, args.processes))
+    runs = run_jobs(jobs)
+    alpha_of = {c["name"]: c["alpha0"] for c in configs}
     results, timings = {}, []
-
-    def collect(stage_results: list[dict], stage: int) -> None:
-        for res in stage_results:
-            results.update(res["results"])
-            keys = ("estimator", "runs", "wall_s", "global_steps", "lane_steps")
-            timings.append({k: res[k] for k in keys} | {"stage": stage})
-
-    alpha_of = {}
-    for job in jobs:
-        for c in job["configs"]:
-            alpha_of[c["name"]] = c["alpha0"]
-    collect(stage1, 1)
+    for res in runs:
+        results.update(res["results"])
+        keys = ("configs", "estimators", "runs", "slots", "wall_s", "global_steps", "lane_steps")
+        timings.append({k: res[k] for k in keys + ("slot_steps",)})
     for n in results:
         results[n]["_alpha0"] = alpha_of[n]
     best = {}
@@ -434,33 +466,15 @@ def main(argv=None) -> dict:
                 cands, key=lambda n: float(final_value(results[n]["reward"]).mean())
             )
 
-    # ---- stage 2: Figure 3 topologies with Figure 1's alpha_0 for coupled advantage
-    topo_names = {}
+    # ---- Figure 3: the topologies at Figure 1's alpha_0 for coupled advantage
+    topo_names, unselected = {}, {}
     if 3 in figs or 2 in figs:
         a0 = alpha_of[best[("coupled", "advantage")]]
-        cfgs = [
-            {"name": f"coupled-advantage-{t}-a{a0:g}", "coupled": True, "alpha0": a0, "topology": t}
-            for t in TOPOLOGIES
-            if t != "tv_star"
-        ]
-        job = {
-            "configs": cfgs,
-            "estimator": "advantage",
-            "R": R,
-            "T": T,
-            "n_agents": N,
-            "seed": args.seed * 100 + 50,
-            "unbiased_scale": args.unbiased_scale,
-        }
-        bins = [
-            [{**job, "configs": cfgs[i :: args.processes], "seed": job["seed"] + i}]
-            for i in range(min(args.processes, len(cfgs)))
-        ]
-        stage2 = run_bins(bins)
-        collect(stage2, 2)
-        for c in cfgs:
-            results[c["name"]]["_alpha0"] = a0
-            topo_names[c["topology"]] = c["name"]
+        for c in fig3_configs(ALPHAS):
+            if c["alpha0"] == a0:
+                topo_names[c["topology"]] = c["name"]
+            else:
+                unselected[c["name"]] = results.pop(c["name"])
         topo_names["tv_star"] = best[("coupled", "advantage")]
         topo_names = {t: topo_names[t] for t in TOPOLOGIES}
     wall = time.perf_counter() - t_start
@@ -498,6 +512,10 @@ def main(argv=None) -> dict:
         "claims": table,
         "wall_time_s": wall,
         "engines": timings,
+        "fig3_unselected_alpha0": {
+            n: {k: summarize({n: m}, T)[n][k]["final_mean"] for k in ("reward", "belief_error")}
+            for n, m in unselected.items()
+        },
         "files": files + ["metrics.csv", "claims.md"],
     }
     with open(args.out / "summary.json", "w") as f:

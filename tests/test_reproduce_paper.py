@@ -18,6 +18,9 @@ def test_quick_reproduction_writes_figures_csv_and_claims(tmp_path):
         assert (tmp_path / name).stat().st_size > 0, name
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert len(summary["final"]) == 22  # 18 configurations of Fig. 1 + 4 more topologies
+    # the other topologies also ran for the two alpha_0 that Figure 1 did not select
+    unselected = summary["fig3_unselected_alpha0"]
+    assert len(unselected) == 8 and not set(unselected) & set(summary["final"])
     assert set(summary["selected_alpha0"]) == {
         f"{p}-{e}" for p in ("coupled", "independent") for e in ("q", "advantage", "td")
     }
