@@ -9,7 +9,8 @@ was 10-20x faster than 2 threads for these small tensors) so that peak memory
 
 1. lane-steps/s and iterations/s for N=5, R=100, advantage estimator, coupled
    policies, time-varying star, for
-   * the fused engine (``FusedNewsvendorNetPG``),
+   * the fused engine (``FusedNewsvendorNetPG``), eager and with ``compile=True``
+     (compilation happens in an untimed 2-iteration warm-up; its time is printed),
    * the plain synchronous reference loop (``benchmarks/sync_reference.py``),
    * the TorchRL pipeline (``TwoHorizonCollector`` + ``NetPGLoss`` + ``NetPGTrainer``),
    * TorchRL's standard ``Collector`` stepping ``NewsvendorEnv`` with the same
@@ -18,7 +19,8 @@ was 10-20x faster than 2 threads for these small tensors) so that peak memory
 2. how the fused engine's cost grows with N (5, 10, 20, 50) and with the number of
    replications (1 ... 1000), with peak memory.
 
-A lane-step is one env step of one rollout lane of one replication. "iterations/s" is
+A lane-step is one env step of one rollout of one replication; for the fused engine
+only the steps its rollouts use are counted (its idle slot-steps are not). "iterations/s" is
 run-iterations per second: (replications x NetPG iterations) / wall time.
 """
 
@@ -38,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
-def _fused(R, N, iters, estimator="advantage"):
+def _fused(R, N, iters, estimator="advantage", compile=False):
     from netpg_torchrl.graphs import graph_from_name
     from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 
@@ -48,11 +50,21 @@ def _fused(R, N, iters, estimator="advantage"):
         estimator=estimator,
         n_agents=N,
         seed=0,
+        compile=compile,
     )
+    t = time.perf_counter()
+    e.run(2)  # warm-up (and, with compile=True, the compilation), not timed
+    warm = time.perf_counter() - t
+    steps0 = e.lane_steps
     t = time.perf_counter()
     e.run(iters)
     dt = time.perf_counter() - t
-    return {"wall_s": dt, "lane_steps": e.lane_steps, "run_iterations": R * iters}
+    return {
+        "wall_s": dt,
+        "warmup_s": warm,
+        "lane_steps": e.lane_steps - steps0,
+        "run_iterations": R * iters,
+    }
 
 
 def _sync(R, N, iters):
@@ -122,6 +134,7 @@ def _measure(args):
     torch.set_num_threads(1)
     fn = {
         "fused": _fused,
+        "fused_compiled": _fused,
         "sync": _sync,
         "torchrl_pipeline": _torchrl_pipeline,
         "torchrl_collector": _torchrl_collector,
@@ -146,6 +159,7 @@ def measure(name, repeats=1, **kwargs):
         "iterations_per_s": its,
         "wall_s": statistics.median(r["wall_s"] for r in runs),
         "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
+        "warmup_s": statistics.median(r.get("warmup_s", 0.0) for r in runs),
         "repeats": repeats,
     }
 
@@ -163,16 +177,19 @@ def main(argv=None):
     R = 10 if q else 100
     side = [
         measure("fused", reps, R=R, N=5, iters=5 if q else 100),
+        measure("fused_compiled", reps, R=R, N=5, iters=5 if q else 100, compile=True),
         measure("sync", reps, R=R, N=5, iters=2 if q else 8),
         measure("torchrl_pipeline", reps, R=R, N=5, iters=2 if q else 8),
         measure("torchrl_collector", reps, R=R, N=5, frames=R * 100 if q else R * 2000),
     ]
-    ref = side[1]
+    ref = side[2]
     print(f"\n== side by side: N=5, R={R}, advantage, coupled, tv_star (median of {reps}) ==")
     print(
         f"{'implementation':22s} {'lane-steps/s':>14s} {'iters/s':>10s} {'x lane-steps':>13s} {'x iters':>9s} {'peak MB':>8s}"
     )
     for r in side:
+        if r.get("warmup_s"):
+            print(f"  ({r['name']}: untimed warm-up {r['warmup_s']:.1f} s)")
         rl = r["lane_steps_per_s"] / ref["lane_steps_per_s"]
         ri = (
             r["iterations_per_s"] / ref["iterations_per_s"]
