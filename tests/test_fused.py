@@ -280,3 +280,27 @@ def test_sampling_tables_and_both_paths_match_the_definition(coupled, std):
         assert (fast == ref).float().mean() > 0.998
     else:
         assert float(span.amax()) > FAST_SPAN  # ... and would not be here
+
+
+def test_one_engine_mixes_estimators_per_run():
+    specs = [
+        FusedRunSpec("q", graph=_tv_star(), estimator="q"),
+        FusedRunSpec("adv", coupled=False, estimator="advantage"),
+        FusedRunSpec("td", graph=_tv_star(), estimator="td"),
+    ]
+    e = FusedNewsvendorNetPG(specs, n_replications=20, seed=4, slots=7)
+    assert e.n_jobs.tolist() == [1] * 20 + [2] * 20 + [3] * 20
+    e.play_episodes()
+    q, v1, v2 = e.res
+    r_hat = e._estimate(torch.arange(e.B))
+    torch.testing.assert_close(r_hat[:20], q[:20])
+    torch.testing.assert_close(r_hat[20:40], (q - v1)[20:40])
+    torch.testing.assert_close(r_hat[40:], (e.rT1 + e.gamma * v2 - v1)[40:])
+    assert (v1[:20] == 0).all() and (v2[:40] == 0).all()  # no value rollouts were run there
+    # every rollout takes at least one step: main T1 + T2 + 1, value T2 + 1
+    assert (e.run_steps >= e.n_jobs).all() and int(e.run_steps.sum()) == e.lane_steps
+    assert e.lane_steps <= e.slot_steps  # 7 slots shared by 60 runs' 120 rollouts
+    with pytest.raises(ValueError, match="spec 'x'.*estimator"):
+        FusedNewsvendorNetPG(
+            [FusedRunSpec("x", graph=_tv_star(), estimator="sarsa")], n_replications=1
+        )
