@@ -300,7 +300,7 @@ class FusedNewsvendorNetPG:
         """Bookkeeping between steps: queue value jobs of main jobs past ``s_T1``, harvest
         finished jobs, update runs whose jobs are all in (when ``updates``), refill slots."""
         occupied = self.s_run >= 0
-        # value jobs start from s_T1 and s_T1+1 (recomputed from the recorded s_T1, a_T1)
+        # value jobs start from s_T1 and s_T1+1, which the main job recorded at k = 0
         spawn = occupied & self.s_main & (self.s_k > 0) & ~self.s_spawned
         if bool(spawn.any()):
             idx = spawn.nonzero().squeeze(1)
