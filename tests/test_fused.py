@@ -16,7 +16,7 @@ from netpg_torchrl.modules import (
     make_belief_copies,
 )
 from netpg_torchrl.modules.beliefs import paper_parameters
-from netpg_torchrl.objectives.paper_score import paper_score_bl
+from netpg_torchrl.objectives.paper_score import others_index, paper_score_bl
 from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
 from netpg_torchrl.transforms import belief_error
@@ -253,7 +253,6 @@ def _reference_actions(theta, inv, u, coupled):
 def test_sampling_tables_and_both_paths_match_the_definition(coupled, std):
     from netpg_torchrl.trainers.fused_kernels import (
         FAST_SPAN,
-        others_index,
         sample_actions,
         sampling_tables,
     )

@@ -23,7 +23,38 @@ import math
 
 import torch
 
-__all__ = ["paper_features_bl", "paper_score_bl"]
+__all__ = [
+    "EXP_FLOOR",
+    "floored_logsumexp",
+    "floored_softmax",
+    "others_index",
+    "paper_features_bl",
+    "paper_score_bl",
+]
+
+
+#: torch's CPU ``exp`` (and ``softmax`` / ``logsumexp``, which call it) runs 7-200x slower
+#: when any argument lies outside about ``[-87, 87]``, ``-inf`` included; exponents are
+#: floored here (``exp(-80) ~ 2e-35``, a normal float32), which changes nothing at float32
+#: precision: a term below ``e^-80`` relative to the largest is read as ``e^-80``.
+EXP_FLOOR = -80.0
+
+
+def others_index(n: int) -> torch.Tensor:
+    """``[N, N-1]``: row ``i`` lists the agents ``j != i`` in order (no ``-inf`` masks)."""
+    return torch.tensor([[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long)
+
+
+def floored_logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``log sum exp x`` along ``dim`` with max-subtraction and exponents floored at ``EXP_FLOOR``."""
+    m = x.amax(dim, keepdim=True)
+    return (x - m).clamp_min_(EXP_FLOOR).exp_().sum(dim).log_().add_(m.squeeze(dim))
+
+
+def floored_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``softmax`` along ``dim`` with exponents floored at ``EXP_FLOOR``."""
+    e = (x - x.amax(dim, keepdim=True)).clamp_min_(EXP_FLOOR).exp_()
+    return e.div_(e.sum(dim, keepdim=True))
 
 
 def paper_features_bl(theta: torch.Tensor, inventory: torch.Tensor) -> torch.Tensor:
@@ -54,15 +85,17 @@ def paper_score_bl(
     onehot = torch.nn.functional.one_hot(action, k).movedim(-1, 1).to(x.dtype)  # [N, K, *B]
     extra = (1,) * (x.ndim - 3)
     # independent: grad of log softmax(x_ii)
-    g_ind = onehot - _softmax(own, 1)
+    g_ind = onehot - floored_softmax(own, 1)
     # coupled: mellowmax over j != n for every holder i and agent n -> [N_h, N_n, K, *B]
-    others = torch.tensor([[j for j in range(n) if j != m] for m in range(n)], device=x.device)
-    lse = _logsumexp(x[:, others], 2)  # log sum_{j != n} exp x^i_j, from [N_h, N_n, N-1, K, *B]
+    others = others_index(n).to(x.device)
+    lse = floored_logsumexp(
+        x[:, others], 2
+    )  # log sum_{j != n} exp x^i_j, from [N_h, N_n, N-1, K, *B]
     z = x - (lse - math.log(n - 1))  # z^i_n
-    pi = _softmax(z, 2)
+    pi = floored_softmax(z, 2)
     e = onehot.unsqueeze(0) - pi  # [N_h, N_n, K, *B]
     # weight of j = i in agent n's mellowmax (<= 1 for n != i; the n = i entries are dropped)
-    w = (own.unsqueeze(1) - lse).clamp_(_EXP_FLOOR, 0.0).exp_()
+    w = (own.unsqueeze(1) - lse).clamp_(EXP_FLOOR, 0.0).exp_()
     eye = torch.eye(n, dtype=torch.bool, device=x.device).view(n, n, 1, *extra)
     w = w.masked_fill(eye, 0.0)
     g_cpl = e[idx, idx] - (w * e).sum(1)
@@ -71,19 +104,3 @@ def paper_score_bl(
     else:
         g = torch.where(coupled.view(*([1] * 2), *coupled.shape), g_cpl, g_ind)
     return torch.stack([g, g * inventory.unsqueeze(1)], dim=2)
-
-
-#: torch's CPU ``exp`` (and ``softmax`` / ``logsumexp``, which call it) runs 7-200x slower
-#: when any argument lies outside about ``[-87, 87]``; terms below ``e^-80`` relative to the
-#: largest are floored there, which changes nothing at float32 precision.
-_EXP_FLOOR = -80.0
-
-
-def _logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
-    m = x.amax(dim, keepdim=True)
-    return (x - m).clamp_min_(_EXP_FLOOR).exp_().sum(dim).log_().add_(m.squeeze(dim))
-
-
-def _softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
-    e = (x - x.amax(dim, keepdim=True)).clamp_min_(_EXP_FLOOR).exp_()
-    return e.div_(e.sum(dim, keepdim=True))

@@ -46,11 +46,10 @@ from netpg_torchrl.envs.newsvendor import validate_newsvendor_params
 from netpg_torchrl.graphs import CommunicationGraph
 from netpg_torchrl.graphs.weights import weights_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
-from netpg_torchrl.objectives.paper_score import paper_score_bl
+from netpg_torchrl.objectives.paper_score import others_index, paper_score_bl
 from netpg_torchrl.objectives.schedules import check_beta
 from netpg_torchrl.trainers.fused_kernels import (
     FAST_SPAN,
-    others_index,
     sample_actions,
     sampling_tables,
     slot_step,
@@ -182,7 +181,6 @@ class FusedNewsvendorNetPG:
         self.beta = rep([s.beta for s in self.specs], torch.float64)
         self.est = rep([_ESTIMATOR_CODE[s.estimator or estimator] for s in self.specs], torch.int64)
         self.n_jobs = self.est + 1  # q: main only; advantage: + V(s_T1); td: + V(s_T1+1)
-        self.L = int(self.n_jobs.max())
         self.period, self.w_table = self._weight_tables()
 
         # ---- parameters (standard layout first, then batch-last [N, N, K, 2, B])

@@ -19,26 +19,20 @@ from __future__ import annotations
 import torch
 
 from netpg_torchrl.envs.newsvendor_math import newsvendor_step
+from netpg_torchrl.objectives.paper_score import (
+    EXP_FLOOR,
+    floored_logsumexp,
+    others_index,
+    paper_score_bl,
+)
+from netpg_torchrl.transforms.consensus import consensus_mix
 
-__all__ = [
-    "EXP_FLOOR",
-    "FAST_SPAN",
-    "others_index",
-    "sampling_tables",
-    "sample_actions",
-    "slot_step",
-]
+__all__ = ["FAST_SPAN", "sampling_tables", "sample_actions", "slot_step", "update_math"]
 
-EXP_FLOOR = -80.0
 #: Largest slope span ``max |theta(k, 2)| * s_max`` for which the one-exp sampler is
 #: valid: its exponents then stay within ``[-80, span / 2]`` and the weights within
 #: ``[e^-span / (N-1), e^span]``, far from float32 overflow.
 FAST_SPAN = 60.0
-
-
-def others_index(n: int) -> torch.Tensor:
-    """``[N, N-1]``: row ``i`` lists the agents ``j != i`` in order."""
-    return torch.tensor([[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long)
 
 
 def sampling_tables(
@@ -109,9 +103,7 @@ def sample_actions(
         if fast:
             w = y.clamp_min(lo).exp() / x.clamp_min(lo).exp().sum(1)
         else:
-            m = x.amax(1)
-            lse = (x - m.unsqueeze(1)).clamp_min(lo).exp().sum(1).log() + m
-            z = y - lse
+            z = y - floored_logsumexp(x, 1)
             w = (z - z.amax(1, keepdim=True)).clamp_min(lo).exp()
     elif fast:  # the own exponents are <= span / 2 after the shift
         w = y.clamp_min(lo).exp()
@@ -212,9 +204,6 @@ def update_math(
         ``(1/N) sum_i ||hat(nabla)_i u_i||`` and belief error
         ``1/(N(N-1)) sum_{i != j} ||theta_j - hat theta^i_j||`` (0 for independent runs).
     """
-    from netpg_torchrl.objectives.paper_score import paper_score_bl
-    from netpg_torchrl.transforms.consensus import consensus_mix
-
     n = theta.shape[0]
     grad = (scale * r_hat) * paper_score_bl(theta, s_t1, a_t1, coupled)  # [N, K, 2, F]
     ar = torch.arange(n, device=theta.device)
