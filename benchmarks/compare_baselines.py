@@ -9,7 +9,7 @@ Algorithms
 * ``netpg``: networked policy gradient play (coupled eq. ``eq_policy`` heads, paper's
   advantage two-horizon estimator, time-varying star with period 5, equal weights,
   ``alpha_t = alpha0 / sqrt(t)``), run by the fused engine
-  (:class:`~netpg_torchrl.trainers.fused.FusedNewsvendorNetPG`, same algorithm as the
+  (:class:`~netpg_torchrl.fused.engine.FusedNewsvendorNetPG`, same algorithm as the
   TorchRL pipeline, several times faster).
 * ``ind``: the paper's "Ind" baseline: same estimator and step sizes, independent
   softmax policies, no beliefs, no consensus.
@@ -83,10 +83,10 @@ if str(ROOT) not in sys.path:
 from netpg_torchrl.baselines import PPOConfig, PPOTrainer, evaluate_team_value  # noqa: E402
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv  # noqa: E402
 from netpg_torchrl.envs.newsvendor_math import newsvendor_step  # noqa: E402
+from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec  # noqa: E402
 from netpg_torchrl.graphs import graph_from_name  # noqa: E402
 from netpg_torchrl.modules import CoupledCategoricalHead, CoupledPolicy  # noqa: E402
 from netpg_torchrl.modules.features import InventoryLinearFeatures  # noqa: E402
-from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec  # noqa: E402
 
 GAME = dict(demand=1.0, opportunity_cost=0.3, inventory_cost=0.1, initial_inventory=1.0)
 N_AGENTS = 5
@@ -504,7 +504,8 @@ def balance_references(job: dict) -> dict[str, dict]:
 
 def run_netpg_balance(job: dict) -> dict:
     """NetPG through the drop-in builder on VMAS balance (R = n_seeds replications)."""
-    from netpg_torchrl.trainers.dropin import evaluate_runs, make_dropin_netpg
+    from netpg_torchrl.evaluation import evaluate_runs
+    from netpg_torchrl.trainers import make_dropin_netpg
 
     budget: EnvBudget = job["budget"]
     fn = balance_fn(job["balance_max_steps"], job["balance_agents"])

@@ -20,7 +20,7 @@ T_f=2000, theta ~ N(0, 0.3^2), alpha_t = alpha_0 / sqrt(t).
   summary.json under ``fig3_unselected_alpha0``.
 
 Speed: all configurations share one fused engine per process
-(:class:`~netpg_torchrl.trainers.fused.FusedNewsvendorNetPG`: a pool of rollout
+(:class:`~netpg_torchrl.fused.engine.FusedNewsvendorNetPG`: a pool of rollout
 slots fed from a queue, any mix of estimators), compiled with ``torch.compile``
 unless ``--no-compile``.
 
@@ -52,8 +52,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec  # noqa: E402
 from netpg_torchrl.graphs import graph_from_name  # noqa: E402
-from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec  # noqa: E402
 
 ESTIMATORS = ("q", "advantage", "td")
 ALPHAS = (10.0, 1.0, 0.1)

@@ -41,8 +41,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 def _fused(R, N, iters, estimator="advantage", compile=False):
+    from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
     from netpg_torchrl.graphs import graph_from_name
-    from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 
     e = FusedNewsvendorNetPG(
         [FusedRunSpec("x", coupled=True, alpha0=0.1, graph=graph_from_name("tv_star", N))],

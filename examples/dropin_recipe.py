@@ -25,11 +25,11 @@ from torchrl.envs import TransformedEnv, VmasEnv
 from torchrl.record.loggers import CSVLogger
 
 from netpg_torchrl.collectors import TwoHorizonCollector
+from netpg_torchrl.envs.batching import ReshapeBatch
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules import make_coupled_policy
 from netpg_torchrl.objectives import NetPGLoss, PolynomialDecay
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
-from netpg_torchrl.trainers.dropin import ReshapeBatch
 from netpg_torchrl.transforms import ConsensusTransform
 
 R, M = 2, 16  # independent runs, two-horizon samples per run and iteration

@@ -18,7 +18,7 @@ Writes into ``--output-dir`` (default ``runs/<exp_name>``): ``config.yaml/json``
 norm and belief error; EMA smoothing with rate 0.05 as in the paper, 95% bands
 over replications), ``checkpoint.pt`` and the offline W&B run (``wandb sync`` it).
 Ctrl-C / SIGTERM saves a checkpoint and exits with 128 + signal; ``--resume``
-continues bit-identically. All logic lives in ``netpg_torchrl.trainers.run``.
+continues bit-identically. All logic lives in ``netpg_torchrl.runs.experiment``.
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ import sys
 
 import torch
 
-from netpg_torchrl.trainers.config import parse_args
-from netpg_torchrl.trainers.run import run_experiment
+from netpg_torchrl.runs.config import parse_args
+from netpg_torchrl.runs.experiment import run_experiment
 
 #: Smaller than the paper's 100 x 2000 so that the example runs in minutes on a laptop CPU.
 EXAMPLE_DEFAULTS = {"n_replications": 20, "n_iterations": 300}

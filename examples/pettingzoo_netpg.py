@@ -37,7 +37,8 @@ import torch
 from torchrl.envs import PettingZooWrapper
 
 from netpg_torchrl.envs import NewsvendorParallelEnv
-from netpg_torchrl.trainers.dropin import evaluate_runs, make_dropin_netpg
+from netpg_torchrl.evaluation import evaluate_runs
+from netpg_torchrl.trainers import make_dropin_netpg
 
 # Per env: agents, episode length, discount, samples M per run and iteration, step
 # size alpha0 (plain SGD on the surrogate, decayed as alpha0 / sqrt(t)), iterations.

@@ -22,7 +22,8 @@ import time
 import torch
 from torchrl.envs import VmasEnv
 
-from netpg_torchrl.trainers.dropin import evaluate_runs, make_dropin_netpg
+from netpg_torchrl.evaluation import evaluate_runs
+from netpg_torchrl.trainers import make_dropin_netpg
 
 
 def main() -> None:

@@ -12,15 +12,15 @@ from netpg_torchrl.collectors import TwoHorizonCollector
 from netpg_torchrl.graphs import SequenceGraph, StaticGraph, time_varying_star
 from netpg_torchrl.modules import CoupledCategoricalHead, CoupledPolicy, InventoryLinearFeatures
 from netpg_torchrl.modules.beliefs import make_belief_copies, paper_parameters
-from netpg_torchrl.trainers import make_newsvendor_netpg
-from netpg_torchrl.trainers.checkpoint import CHECKPOINT_NAME, CheckpointError, save_checkpoint
-from netpg_torchrl.trainers.config import (
+from netpg_torchrl.runs.checkpoint import CHECKPOINT_NAME, CheckpointError, save_checkpoint
+from netpg_torchrl.runs.config import (
     ExperimentConfig,
     NetPGConfig,
     RunConfig,
     load_config_file,
 )
-from netpg_torchrl.trainers.run import run_experiment
+from netpg_torchrl.runs.experiment import run_experiment
+from netpg_torchrl.trainers import make_newsvendor_netpg
 from netpg_torchrl.transforms import ConsensusTransform
 
 R, N = 2, 3

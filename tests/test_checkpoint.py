@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from netpg_torchrl.trainers import make_newsvendor_netpg
-from netpg_torchrl.trainers.checkpoint import (
+from netpg_torchrl.runs.checkpoint import (
     CHECKPOINT_NAME,
     PREVIOUS_NAME,
     CheckpointError,
@@ -22,8 +21,9 @@ from netpg_torchrl.trainers.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from netpg_torchrl.trainers.config import ExperimentConfig, NetPGConfig, RunConfig
-from netpg_torchrl.trainers.run import run_experiment
+from netpg_torchrl.runs.config import ExperimentConfig, NetPGConfig, RunConfig
+from netpg_torchrl.runs.experiment import run_experiment
+from netpg_torchrl.trainers import make_newsvendor_netpg
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "newsvendor_netpg.py"

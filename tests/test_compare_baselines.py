@@ -70,8 +70,8 @@ def test_seed_ci_uses_student_t(cb):
 
 
 def test_fused_driver_counts_steps_and_never_reuses_a_stale_episode(cb):
+    from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
     from netpg_torchrl.graphs import graph_from_name
-    from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 
     g = graph_from_name("tv_star", 5, period=5)
     eng = FusedNewsvendorNetPG([FusedRunSpec("a", graph=g)], n_replications=2, seed=0)

@@ -9,8 +9,7 @@ import json
 import pytest
 import yaml
 
-from netpg_torchrl.trainers import make_newsvendor_netpg
-from netpg_torchrl.trainers.config import (
+from netpg_torchrl.runs.config import (
     BACKENDS,
     ExperimentConfig,
     NetPGConfig,
@@ -20,7 +19,8 @@ from netpg_torchrl.trainers.config import (
     load_config_file,
     parse_args,
 )
-from netpg_torchrl.trainers.run import BUILDERS
+from netpg_torchrl.runs.experiment import BUILDERS
+from netpg_torchrl.trainers import make_newsvendor_netpg
 
 
 def test_netpg_config_mirrors_the_builder_signature():

@@ -12,15 +12,11 @@ from torchrl.envs import PettingZooWrapper, SerialEnv, TransformedEnv, VmasEnv
 
 from netpg_torchrl.collectors import TwoHorizonCollector
 from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorParallelEnv
+from netpg_torchrl.envs.batching import ReshapeBatch, make_batched_env
+from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.modules import make_coupled_policy
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
-from netpg_torchrl.trainers.dropin import (
-    ReshapeBatch,
-    choose_estimator,
-    evaluate_runs,
-    make_batched_env,
-    make_dropin_netpg,
-)
+from netpg_torchrl.trainers.dropin import choose_estimator, make_dropin_netpg
 
 
 def _newsvendor_fn(*, n_envs: int, seed: int):

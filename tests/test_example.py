@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from netpg_torchrl.runs.logging import read_wandb_offline_run
 from netpg_torchrl.trainers import METRICS
-from netpg_torchrl.trainers.logging import read_wandb_offline_run
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "examples" / "newsvendor_netpg.py"

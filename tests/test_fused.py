@@ -9,6 +9,8 @@ import torch
 from scipy.stats import norm
 from tensordict import TensorDict
 
+from netpg_torchrl.functional.score import others_index, paper_score_bl
+from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
 from netpg_torchrl.graphs import ErdosRenyiGraph, equal_neighbor_weights, graph_from_name
 from netpg_torchrl.modules import (
     CoupledCategoricalHead,
@@ -16,8 +18,6 @@ from netpg_torchrl.modules import (
     make_belief_copies,
 )
 from netpg_torchrl.modules.beliefs import paper_parameters
-from netpg_torchrl.objectives.paper_score import others_index, paper_score_bl
-from netpg_torchrl.trainers.fused import FusedNewsvendorNetPG, FusedRunSpec
 from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
 from netpg_torchrl.transforms import belief_error
 
@@ -190,8 +190,8 @@ def test_errors_name_the_argument():
 
 def test_example_fused_backend_end_to_end(tmp_path):
     """`--backend fused` runs the same experiment layer (config, CSV, plot) with the fast engine."""
-    from netpg_torchrl.trainers.config import parse_args
-    from netpg_torchrl.trainers.run import run_experiment
+    from netpg_torchrl.runs.config import parse_args
+    from netpg_torchrl.runs.experiment import run_experiment
 
     cfg = parse_args(
         [
@@ -251,7 +251,7 @@ def _reference_actions(theta, inv, u, coupled):
 @pytest.mark.parametrize("coupled", [True, False])
 @pytest.mark.parametrize("std", [1.0, 30.0])
 def test_sampling_tables_and_both_paths_match_the_definition(coupled, std):
-    from netpg_torchrl.trainers.fused_kernels import (
+    from netpg_torchrl.fused.kernels import (
         FAST_SPAN,
         sample_actions,
         sampling_tables,

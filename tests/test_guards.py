@@ -7,11 +7,11 @@ import math
 import pytest
 import torch
 
+from netpg_torchrl.runs.checkpoint import CHECKPOINT_NAME, load_checkpoint
+from netpg_torchrl.runs.config import ExperimentConfig, NetPGConfig, RunConfig
+from netpg_torchrl.runs.guards import FiniteGuard, NonFiniteError, check_finite
 from netpg_torchrl.trainers import NetPGTrainer, make_newsvendor_netpg
 from netpg_torchrl.trainers import run as run_module
-from netpg_torchrl.trainers.checkpoint import CHECKPOINT_NAME, load_checkpoint
-from netpg_torchrl.trainers.config import ExperimentConfig, NetPGConfig, RunConfig
-from netpg_torchrl.trainers.guards import FiniteGuard, NonFiniteError, check_finite
 
 
 def _poison(trainer, rep: int = 1, agent: int = 2) -> None:

@@ -10,9 +10,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from netpg_torchrl.trainers import METRICS
-from netpg_torchrl.trainers.config import ExperimentConfig, NetPGConfig, RunConfig
-from netpg_torchrl.trainers.logging import (
+from netpg_torchrl.runs.config import ExperimentConfig, NetPGConfig, RunConfig
+from netpg_torchrl.runs.experiment import run_experiment
+from netpg_torchrl.runs.logging import (
     ci_band,
     ema,
     make_loggers,
@@ -20,7 +20,7 @@ from netpg_torchrl.trainers.logging import (
     summarize,
     write_results,
 )
-from netpg_torchrl.trainers.run import run_experiment
+from netpg_torchrl.trainers import METRICS
 
 
 @pytest.fixture(autouse=True)

@@ -1,11 +1,6 @@
-"""IPPO, MAPPO and independent policy-gradient baselines, and the shared team-value evaluation."""
+"""IPPO, MAPPO and independent policy-gradient baselines (the shared team-value evaluation, re-exported from :mod:`netpg_torchrl.evaluation`)."""
 
 from netpg_torchrl.baselines.config import PPOConfig
-from netpg_torchrl.baselines.evaluation import (
-    TeamValueEstimate,
-    discounted_team_returns,
-    evaluate_team_value,
-)
 from netpg_torchrl.baselines.ppo import (
     IPPO,
     MAPPO,
@@ -16,6 +11,11 @@ from netpg_torchrl.baselines.ppo import (
     make_ppo_loss,
     make_ppo_policy,
     train_ppo,
+)
+from netpg_torchrl.evaluation.team_value import (
+    TeamValueEstimate,
+    discounted_team_returns,
+    evaluate_team_value,
 )
 
 __all__ = [

@@ -58,11 +58,11 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
+from netpg_torchrl.functional.returns import ESTIMATORS
 
 __all__ = ["TwoHorizonCollector", "Estimator", "lanes_for", "ESTIMATORS"]
 
 Estimator = Literal["q", "advantage", "td"]
-ESTIMATORS: tuple[str, ...] = ("q", "advantage", "td")
 _LANES = {"q": 1, "advantage": 2, "td": 3}
 
 

@@ -1,5 +1,6 @@
 """Coupled policy heads conditioned on belief tensors (eq. ``eq_policy``) and parameter copies."""
 
+from netpg_torchrl.functional.policy import mellowmax, mellowmax_others
 from netpg_torchrl.modules.beliefs import (
     BeliefInit,
     diagonal_mask,
@@ -12,7 +13,6 @@ from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead, sa
 from netpg_torchrl.modules.coupled_gaussian import CoupledGaussianHead
 from netpg_torchrl.modules.features import InventoryLinearFeatures, MLPFeatures, stack_module_params
 from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
-from netpg_torchrl.modules.mellowmax import mellowmax, mellowmax_others
 from netpg_torchrl.modules.policy import CoupledPolicy
 
 __all__ = [

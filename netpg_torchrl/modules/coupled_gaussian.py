@@ -45,8 +45,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictParams
 from torch import nn
 
+from netpg_torchrl.functional.policy import mellowmax_others
 from netpg_torchrl.modules.beliefs import _check_square, grad_to_diagonal, true_parameters
-from netpg_torchrl.modules.mellowmax import mellowmax_others
 
 __all__ = ["CoupledGaussianHead", "squash", "unsquash", "tanh_log_det_jacobian"]
 

@@ -1,8 +1,8 @@
 """The NetPG loss (eq. ``eq_def_sg``) and the step-size schedule (Assumption ``as_step``)."""
 
+from netpg_torchrl.functional.score import paper_score_bl
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
 from netpg_torchrl.objectives.netpg import NetPGLoss, estimate_return
-from netpg_torchrl.objectives.paper_score import paper_score_bl
 from netpg_torchrl.objectives.schedules import PolynomialDecay, check_beta
 
 __all__ = [

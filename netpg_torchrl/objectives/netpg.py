@@ -12,45 +12,9 @@ from torchrl.objectives import LossModule
 
 from netpg_torchrl.collectors.horizons import check_gamma
 from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
+from netpg_torchrl.functional.returns import estimate_return
 
 __all__ = ["NetPGLoss", "estimate_return"]
-
-
-def estimate_return(
-    estimator: str,
-    *,
-    q_value: torch.Tensor,
-    value: torch.Tensor | None = None,
-    reward_t1: torch.Tensor | None = None,
-    next_value: torch.Tensor | None = None,
-    gamma: float,
-) -> torch.Tensor:
-    """``hat R_i`` of eq. ``eq_def_sg`` from the collector's estimates (appendix ``sec_sgd_R``).
-
-    * ``"q"``: ``hat Q_i(s_T1, a_T1)`` (eq. ``eq_r_info``);
-    * ``"advantage"``: ``hat Q_i(s_T1, a_T1) - hat V_i(s_T1)`` (eq. ``eq_r_info_1``);
-    * ``"td"``: ``r_i(s_T1, a_T1) + gamma hat V_i(s_{T1+1}) - hat V_i(s_T1)`` (eq. ``eq_r_end_2``).
-    """
-    if estimator == "q":
-        return q_value
-    if estimator == "advantage":
-        _need(value, "value", estimator)
-        return q_value - value
-    if estimator == "td":
-        _need(value, "value", estimator)
-        _need(reward_t1, "reward_T1", estimator)
-        _need(next_value, "next_value", estimator)
-        return reward_t1 + gamma * next_value - value
-    raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
-
-
-def _need(x, name, estimator):
-    if x is None:
-        raise KeyError(
-            f"the {estimator!r} estimator needs the collector's {name!r} estimate (key set by "
-            f"NetPGLoss.set_keys({name}=...), default ('agents', {name!r})); collect with "
-            f"TwoHorizonCollector(estimator={estimator!r})."
-        )
 
 
 class NetPGLoss(LossModule):

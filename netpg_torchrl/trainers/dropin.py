@@ -1,7 +1,7 @@
 """NetPG as a drop-in for a TorchRL multi-agent env: one call from ``env_fn`` to a trainer.
 
 :func:`make_dropin_netpg` builds, from an env factory ``env_fn(n_envs=..., seed=...)``
-(the convention of :func:`~netpg_torchrl.baselines.evaluation.evaluate_team_value`,
+(the convention of :func:`~netpg_torchrl.evaluation.team_value.evaluate_team_value`,
 so the same factory serves training and evaluation):
 
 1. the env with batch ``[R, L]`` (``[R, M, L]`` with ``M = samples_per_run > 1``):
@@ -32,21 +32,20 @@ Estimators (``estimator=``):
 
 from __future__ import annotations
 
-import inspect
-import math
-from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any, Literal
 
-import torch
-from torchrl.envs import BatchSizeTransform, EnvBase, ParallelEnv, SerialEnv, TransformedEnv
-from torchrl.envs.utils import ExplorationType
+from torchrl.envs import EnvBase
 
-from netpg_torchrl.baselines.evaluation import TeamValueEstimate, evaluate_team_value
 from netpg_torchrl.collectors.two_horizon import TwoHorizonCollector, lanes_for
+from netpg_torchrl.envs.batching import (
+    EnvFn,
+    ReshapeBatch,
+    make_batched_env,
+    supports_reset_to_state,
+)
+from netpg_torchrl.evaluation.runs import RunsValue, evaluate_runs
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
-from netpg_torchrl.modules.policy import CoupledPolicy
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
@@ -64,14 +63,6 @@ __all__ = [
 
 DropinEstimator = Literal["q", "advantage", "td", "learned_baseline"]
 DROPIN_ESTIMATORS: tuple[str, ...] = ("q", "advantage", "td", "learned_baseline")
-EnvFn = Callable[..., EnvBase]
-
-
-def supports_reset_to_state(env: EnvBase) -> bool:
-    """Whether ``env.reset(td, set_state=True)`` restores a saved state named by ``env.state_keys``."""
-    return bool(getattr(env, "_supports_set_state", False)) and bool(
-        getattr(env, "state_keys", None)
-    )
 
 
 def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> tuple[str, str]:
@@ -106,78 +97,6 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
             f"'q'.{hint}"
         )
     return estimator, "requested"
-
-
-class ReshapeBatch(BatchSizeTransform):
-    """``BatchSizeTransform`` that also reshapes the input of (partial) resets.
-
-    The stock transform reshapes outputs and step inputs only, so a partial reset's
-    ``"_reset"`` mask would reach the base env with the new shape; setting
-    ``enable_inv_on_reset`` runs its inverse (a reshape to the base batch) on resets too.
-    """
-
-    enable_inv_on_reset = True
-
-    def __init__(self, batch_shape: tuple[int, ...]):
-        super().__init__(reshape_fn=_Reshape(batch_shape))
-
-
-class _Reshape:
-    """``BatchSizeTransform`` reshape function (a class, so that it pickles)."""
-
-    def __init__(self, shape: tuple[int, ...]):
-        self.shape = tuple(shape)
-
-    def __call__(self, data):
-        return data.reshape(*self.shape)
-
-    def __repr__(self) -> str:
-        return f"reshape{self.shape}"
-
-
-def _call_factory(env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int) -> EnvBase:
-    params = inspect.signature(env_fn).parameters
-    if "batch_size" in params:
-        return env_fn(batch_size=batch_shape, seed=seed)
-    return env_fn(n_envs=math.prod(batch_shape), seed=seed)
-
-
-def make_batched_env(
-    env_fn: EnvFn,
-    batch_shape: tuple[int, ...],
-    *,
-    seed: int = 0,
-    batched: Literal["serial", "parallel"] = "serial",
-) -> EnvBase:
-    """An env with batch ``batch_shape`` from ``env_fn``.
-
-    ``env_fn(batch_size=batch_shape, seed=...)`` if the factory takes ``batch_size``,
-    else ``env_fn(n_envs=prod(batch_shape), seed=...)``. A flat ``[B]`` result is
-    reshaped (``BatchSizeTransform``); an unbatched ``[]`` one is rebuilt ``B`` times
-    with seeds ``seed, seed + 1, ...`` inside a ``SerialEnv`` (or ``ParallelEnv``).
-    """
-    shape = tuple(int(s) for s in batch_shape)
-    total = math.prod(shape)
-    env = _call_factory(env_fn, shape, seed)
-    bs = tuple(env.batch_size)
-    if bs == shape:
-        return env
-    if bs == ():
-        env.close()
-        if batched not in ("serial", "parallel"):
-            raise ValueError(f"batched={batched!r} must be 'serial' or 'parallel'.")
-        cls = SerialEnv if batched == "serial" else ParallelEnv
-        kwargs = [{"n_envs": 1, "seed": seed + k} for k in range(total)]
-        env = cls(total, env_fn, create_env_kwargs=kwargs)
-        bs = (total,)
-    if bs == (total,):
-        if len(shape) == 1:
-            return env
-        return TransformedEnv(env, ReshapeBatch(shape))
-    raise ValueError(
-        f"env_fn returned an env with batch_size {bs}; expected [], [{total}] or {list(shape)} "
-        f"(asked for n_envs={total})."
-    )
 
 
 def _reward_key(env: EnvBase, group: str):
@@ -321,49 +240,6 @@ def make_dropin_netpg(
 
 def _collector_estimator(estimator: str) -> str:
     return "q" if estimator == "learned_baseline" else estimator
-
-
-@dataclass(frozen=True)
-class RunsValue:
-    """:func:`evaluate_runs` result: the pooled estimate and each run's mean ``[R]``."""
-
-    pooled: TeamValueEstimate
-    per_run: torch.Tensor
-
-
-def evaluate_runs(
-    env_fn: EnvFn,
-    policy: CoupledPolicy | None,
-    *,
-    n_replications: int,
-    episodes_per_run: int,
-    horizon: int,
-    gamma: float,
-    seed: int = 0,
-    batched: Literal["serial", "parallel"] = "serial",
-    exploration_type: ExplorationType = ExplorationType.RANDOM,
-) -> RunsValue:
-    """Discounted team value of every run's policy (or of the uniform random policy, ``None``).
-
-    Runs :func:`~netpg_torchrl.baselines.evaluation.evaluate_team_value` on an env of
-    batch ``[R, E]`` so that run ``r``'s policy plays episodes ``[r, :]``; the same
-    env, horizon, budget and seed serve the random baseline.
-    """
-    shape = (n_replications, episodes_per_run)
-
-    def batched_fn(*, n_envs: int, seed: int) -> EnvBase:
-        return make_batched_env(env_fn, shape, seed=seed, batched=batched)
-
-    est = evaluate_team_value(
-        batched_fn,
-        policy,
-        n_episodes=math.prod(shape),
-        horizon=horizon,
-        gamma=gamma,
-        seed=seed,
-        exploration_type=exploration_type,
-    )
-    return RunsValue(pooled=est, per_run=est.returns.reshape(shape).mean(-1))
 
 
 __all__ += ["DROPIN_ESTIMATORS", "ReshapeBatch", "RunsValue"]

@@ -83,7 +83,7 @@ class NetPGTrainer:
         beta: decay exponent (``alpha_t = alpha_0 / t^beta``, Assumption ``as_step``).
         guard: optional hook ``guard(trainer, metrics)`` called at the end of every
             :meth:`step`, after consensus (the copies still hold this iteration's
-            ``.grad``); e.g. :class:`~netpg_torchrl.trainers.guards.FiniteGuard`,
+            ``.grad``); e.g. :class:`~netpg_torchrl.runs.guards.FiniteGuard`,
             which raises on NaN/inf. Also settable as the attribute ``guard``.
     """
 

@@ -1,0 +1,37 @@
+"""The paper's equations as pure tensor functions: the one home of the math both engines share.
+
+In the style of TorchRL's ``objectives/value/functional.py``: no modules, no state, no
+RNG. The TensorDict modules (heads, loss, transforms), the fused engine and the
+benchmarks' synchronous reference all import from here, so no equation is written twice.
+
+* :mod:`~netpg_torchrl.functional.policy` -- eq. ``eq_policy``: mellowmax and the coupled
+  logits, with the floored exp helpers that keep torch's CPU ``exp`` on its fast path;
+* :mod:`~netpg_torchrl.functional.score` -- the closed-form score of the paper's policy;
+* :mod:`~netpg_torchrl.functional.returns` -- ``hat R_i`` (eqs. ``eq_r_info``-``eq_r_end_2``)
+  and the gradient's unbiased scale ``1/(1-gamma)``.
+"""
+
+from netpg_torchrl.functional.policy import (
+    EXP_FLOOR,
+    floored_logsumexp,
+    floored_softmax,
+    mellowmax,
+    mellowmax_others,
+    others_index,
+)
+from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
+from netpg_torchrl.functional.score import paper_features_bl, paper_score_bl
+
+__all__ = [
+    "ESTIMATORS",
+    "EXP_FLOOR",
+    "estimate_return",
+    "floored_logsumexp",
+    "floored_softmax",
+    "gradient_scale",
+    "mellowmax",
+    "mellowmax_others",
+    "others_index",
+    "paper_features_bl",
+    "paper_score_bl",
+]

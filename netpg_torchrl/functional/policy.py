@@ -1,0 +1,88 @@
+"""The mellowmax operator of Asadi & Littman (2017), as used in eq. ``eq_policy``.
+
+``mellowmax_{j in S}(x_j) = log( (1/|S|) sum_{j in S} exp(x_j) )``, a smooth
+stand-in for ``max``. The seed paper's coupled policy subtracts, for agent ``n``,
+the mellowmax over the *other* agents ``j != n`` with the normalisation
+``1/(N-1)``. Both are computed with log-sum-exp, so they are finite for any finite
+input (no overflow for large logits, no ``log 0``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "EXP_FLOOR",
+    "floored_logsumexp",
+    "floored_softmax",
+    "mellowmax",
+    "mellowmax_others",
+    "others_index",
+]
+
+
+#: torch's CPU ``exp`` (and ``softmax`` / ``logsumexp``, which call it) runs 7-200x slower
+#: when any argument lies outside about ``[-87, 87]``, ``-inf`` included; exponents are
+#: floored here (``exp(-80) ~ 2e-35``, a normal float32), which changes nothing at float32
+#: precision: a term below ``e^-80`` relative to the largest is read as ``e^-80``.
+EXP_FLOOR = -80.0
+
+
+def others_index(n: int) -> torch.Tensor:
+    """``[N, N-1]``: row ``i`` lists the agents ``j != i`` in order (no ``-inf`` masks)."""
+    return torch.tensor([[j for j in range(n) if j != i] for i in range(n)], dtype=torch.long)
+
+
+def floored_logsumexp(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``log sum exp x`` along ``dim`` with max-subtraction and exponents floored at ``EXP_FLOOR``."""
+    m = x.amax(dim, keepdim=True)
+    return (x - m).clamp_min_(EXP_FLOOR).exp_().sum(dim).log_().add_(m.squeeze(dim))
+
+
+def floored_softmax(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``softmax`` along ``dim`` with exponents floored at ``EXP_FLOOR``."""
+    e = (x - x.amax(dim, keepdim=True)).clamp_min_(EXP_FLOOR).exp_()
+    return e.div_(e.sum(dim, keepdim=True))
+
+
+def mellowmax(x: torch.Tensor, dim: int = -1, *, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """``log(mean(exp(x)))`` along ``dim``, over the entries where ``mask`` is True.
+
+    Args:
+        x: any float tensor.
+        dim: the dimension to reduce.
+        mask: optional bool tensor broadcastable to ``x``; entries where it is False
+            are left out of both the sum and the count. Every slice must keep at
+            least one entry.
+    """
+    if mask is None:
+        return torch.logsumexp(x, dim) - math.log(x.shape[dim])
+    mask = mask.expand_as(x)
+    count = mask.sum(dim)
+    if bool((count == 0).any()):
+        raise ValueError(
+            "mellowmax: `mask` leaves an empty slice; keep at least one entry per slice."
+        )
+    masked = x.masked_fill(~mask, float("-inf"))
+    return torch.logsumexp(masked, dim) - count.to(x.dtype).log()
+
+
+def mellowmax_others(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
+    """For every index ``n`` along ``dim``, the mellowmax over all ``j != n``.
+
+    ``out[..., n, ...] = log( 1/(N-1) sum_{j != n} exp(x[..., j, ...]) )`` with
+    ``N = x.shape[dim]`` -- the term ``tilde(theta)`` of eq. ``eq_policy``.
+    Costs ``N`` times the input (an ``N x N`` masked log-sum-exp).
+    """
+    n = x.shape[dim]
+    if n < 2:
+        raise ValueError(f"mellowmax_others needs at least 2 entries along dim {dim}, got {n}.")
+    dim = dim % x.ndim
+    # [..., N(n), N(j), ...]: row n holds every x_j, with j == n masked out.
+    expanded = x.unsqueeze(dim).expand(*x.shape[:dim], n, *x.shape[dim:])
+    eye = torch.eye(n, dtype=torch.bool, device=x.device)
+    eye = eye.view(n, n, *([1] * (x.ndim - dim - 1)))
+    masked = expanded.masked_fill(eye, float("-inf"))
+    return torch.logsumexp(masked, dim + 1) - math.log(n - 1)

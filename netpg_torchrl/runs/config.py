@@ -1,0 +1,458 @@
+"""Run configurations: validated dataclasses, loadable from the CLI and YAML/JSON files.
+
+Two dataclasses, one per concern:
+
+* :class:`NetPGConfig` -- exactly the keyword arguments of
+  :func:`~netpg_torchrl.trainers.make_newsvendor_netpg` (same names, same
+  defaults; a test keeps them in sync). Everything that changes the trajectory of
+  a run lives here, so a checkpoint is compatible iff its ``NetPGConfig`` matches.
+* :class:`RunConfig` -- how the run is executed and reported: iterations, output
+  directory, loggers, checkpoints, backend.
+
+:class:`ExperimentConfig` holds one of each. Files hold either the two sections
+``{"netpg": {...}, "run": {...}}`` or one flat mapping (field names do not
+overlap). Precedence is defaults < ``--config`` file < command-line flags.
+
+Every field carries an attribute docstring (the string literal under it); they
+are the ``--help`` texts, so the documentation and the CLI cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import math
+import numbers
+import os
+import textwrap
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
+from netpg_torchrl.envs.newsvendor import validate_newsvendor_params
+from netpg_torchrl.graphs import GRAPH_NAMES, WEIGHT_NAMES, graph_from_name
+from netpg_torchrl.modules.beliefs import BeliefInit
+from netpg_torchrl.objectives.schedules import check_beta
+
+__all__ = [
+    "BACKENDS",
+    "LOGGERS",
+    "ExperimentConfig",
+    "NetPGConfig",
+    "RunConfig",
+    "build_parser",
+    "load_config_file",
+    "parse_args",
+]
+
+#: Training engines :func:`~netpg_torchrl.runs.experiment.run_experiment` can build.
+#: Adding one: append its name here and its builder to ``run.BUILDERS``.
+BACKENDS: tuple[str, ...] = ("torchrl", "fused")
+#: Logger names accepted by :attr:`RunConfig.logger`.
+LOGGERS: tuple[str, ...] = ("wandb", "csv", "tensorboard", "none")
+#: The topologies :func:`make_newsvendor_netpg` can build. ``"erdos_renyi"`` needs a
+#: graph generator that the builder does not pass (yet).
+TOPOLOGIES: tuple[str, ...] = tuple(n for n in GRAPH_NAMES if n != "erdos_renyi")
+
+_POLICIES = ("coupled", "independent")
+_BELIEF_INITS = ("exact", "noisy", "independent", "zeros")
+
+Backend = Literal["torchrl", "fused"]
+LoggerName = Literal["wandb", "csv", "tensorboard", "none"]
+
+
+def _check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}={value!r} is not one of {list(choices)}.")
+
+
+def _check_int(name: str, value: Any, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {name}={value}.")
+    return int(value)
+
+
+def _check_real(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a real number, got {value!r}.")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be finite, got {name}={value}.")
+    return value
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}.")
+    return value
+
+
+@dataclass
+class NetPGConfig:
+    """The paper's Section V setup; the keyword arguments of ``make_newsvendor_netpg``."""
+
+    n_agents: int = 5
+    """number of agents N >= 2 (the paper: 5)."""
+    n_replications: int = 100
+    """independent runs R, batched; the CI bands are over them (the paper: 100)."""
+    estimator: Estimator = "advantage"
+    """return estimate hat R_i: 'q' (eq_r_info), 'advantage' (eq_r_info_1) or 'td' (eq_r_end_2)."""
+    policy: Literal["coupled", "independent"] = "coupled"
+    """'coupled' (mellowmax policies on beliefs, eq_policy) or 'independent' (the paper's Ind)."""
+    topology: str = field(default="tv_star", metadata={"choices": TOPOLOGIES})
+    """communication graph G_t; 'tv_star' is the paper's time-varying star."""
+    period: int = 5
+    """steps over which the 'tv_star'/'tv_ring' edges are dealt out (window T_G)."""
+    weights: str = field(default="equal", metadata={"choices": WEIGHT_NAMES})
+    """consensus weight rule (Assumption as_com_weights): 'equal' or 'metropolis'."""
+    gamma: float = 0.95
+    """discount factor in (0, 1)."""
+    alpha0: float = 0.1
+    """initial step size alpha_0 > 0 of alpha_t = alpha_0 / t^beta (0.1 was the best of the paper grid {10, 1, 0.1} for coupled advantage with the 1/(1-gamma) gradient scale; benchmarks/reproduce_paper.py)."""
+    beta: float = 0.5
+    """step-size decay exponent in [1/2, 1) (Assumption as_step; 1/2 is the paper's 1/sqrt(t))."""
+    init_std: float = 0.3
+    """standard deviation of the initial theta ~ N(0, init_std^2)."""
+    belief_init: BeliefInit = "independent"
+    """initial beliefs about the others: 'exact', 'noisy', 'independent' or 'zeros'."""
+    seed: int = 0
+    """seed of every random stream (init, beliefs, actions, horizons, env)."""
+    demand: float = 1.0
+    """market demand D > 0."""
+    opportunity_cost: float = 0.3
+    """unit opportunity cost c_o >= 0."""
+    inventory_cost: float = 0.1
+    """unit inventory cost c_s >= 0."""
+    initial_inventory: float = 1.0
+    """every agent's inventory at reset, >= 0."""
+    unbiased_scale: bool = True
+    """scale the gradient by 1/(1-gamma) so it is unbiased (see NetPGLoss)."""
+
+    def __post_init__(self) -> None:
+        self.n_agents = _check_int("n_agents", self.n_agents, 2)
+        self.n_replications = _check_int("n_replications", self.n_replications, 1)
+        _check_choice("estimator", self.estimator, ESTIMATORS)
+        _check_choice("policy", self.policy, _POLICIES)
+        if self.topology == "erdos_renyi":
+            raise ValueError(
+                "topology='erdos_renyi' is not supported by make_newsvendor_netpg (it needs a "
+                f"graph generator the builder does not pass); use one of {list(TOPOLOGIES)}."
+            )
+        _check_choice("topology", self.topology, TOPOLOGIES)
+        self.period = _check_int("period", self.period, 1)
+        _check_choice("weights", self.weights, WEIGHT_NAMES)
+        self.gamma = _check_real("gamma", self.gamma)
+        if not 0.0 < self.gamma < 1.0:
+            raise ValueError(f"gamma={self.gamma} must lie in the open interval (0, 1).")
+        self.alpha0 = _check_real("alpha0", self.alpha0)
+        if self.alpha0 <= 0:
+            raise ValueError(f"alpha0={self.alpha0} must be > 0 (the initial step size).")
+        self.beta = check_beta(_check_real("beta", self.beta))
+        self.init_std = _check_real("init_std", self.init_std)
+        if self.init_std < 0:
+            raise ValueError(f"init_std={self.init_std} must be >= 0.")
+        _check_choice("belief_init", self.belief_init, _BELIEF_INITS)
+        self.seed = _check_int("seed", self.seed, 0)
+        for name in ("demand", "opportunity_cost", "inventory_cost", "initial_inventory"):
+            setattr(self, name, _check_real(name, getattr(self, name)))
+        validate_newsvendor_params(
+            n_agents=self.n_agents,
+            demand=self.demand,
+            opportunity_cost=self.opportunity_cost,
+            inventory_cost=self.inventory_cost,
+            initial_inventory=self.initial_inventory,
+            max_steps=None,
+        )
+        self.unbiased_scale = _check_bool("unbiased_scale", self.unbiased_scale)
+        if self.policy == "coupled":
+            # Build the graph once so a topology that breaks Assumption 1 fails here,
+            # naming the fields, instead of deep inside the builder.
+            try:
+                graph_from_name(self.topology, self.n_agents, period=self.period)
+            except ValueError as err:
+                raise ValueError(
+                    f"topology={self.topology!r} with n_agents={self.n_agents}, "
+                    f"period={self.period}: {err}"
+                ) from err
+
+
+@dataclass
+class RunConfig:
+    """How a run is executed, logged and checkpointed (does not change its trajectory)."""
+
+    n_iterations: int = 2000
+    """training iterations T (the paper: 2000)."""
+    output_dir: str | None = None
+    """where config, metrics, plot, checkpoints and logs go (default: runs/<exp_name>)."""
+    logger: list[LoggerName] = field(default_factory=lambda: ["wandb", "csv"])
+    """one or more of 'wandb', 'csv', 'tensorboard' (needs the tensorboard package), or 'none'."""
+    wandb_mode: Literal["offline", "online"] = "offline"
+    """'offline' writes the W&B run to disk only (sync later with `wandb sync`); 'online' uploads."""
+    wandb_project: str = "netpg-torchrl"
+    """W&B project."""
+    wandb_group: str | None = None
+    """W&B group; give a sweep one name (default: exp_name without the seed)."""
+    checkpoint_every: int = 100
+    """save a checkpoint every K iterations (0: only at the end and on SIGINT/SIGTERM)."""
+    resume: bool = False
+    """continue from <output_dir>/checkpoint.pt (the NetPG config must match)."""
+    backend: Backend = "torchrl"
+    """training engine: 'torchrl' (the TorchRL components: checkpoint/resume) or 'fused' (the fast asynchronous engine, newsvendor only; runs in one go, no checkpoints)."""
+    progress: bool = True
+    """show a tqdm progress bar."""
+    plot: bool = True
+    """write metrics.png (reward, gradient norm, belief error with 95% bands)."""
+    exp_name: str | None = None
+    """run name (default: newsvendor_<policy>_<estimator>_<topology>_s<seed>)."""
+
+    def __post_init__(self) -> None:
+        self.n_iterations = _check_int("n_iterations", self.n_iterations, 1)
+        if isinstance(self.logger, str):
+            self.logger = [self.logger]
+        if not isinstance(self.logger, Sequence) or not self.logger:
+            raise ValueError(
+                f"logger must be a non-empty list of {list(LOGGERS)}, got {self.logger!r}."
+            )
+        self.logger = list(dict.fromkeys(self.logger))
+        for name in self.logger:
+            _check_choice("logger", name, LOGGERS)
+        if "none" in self.logger and len(self.logger) > 1:
+            raise ValueError(f"logger='none' cannot be combined with others, got {self.logger}.")
+        _check_choice("wandb_mode", self.wandb_mode, ("offline", "online"))
+        for name in ("output_dir", "wandb_group", "exp_name"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, (str, os.PathLike)) or not str(value)):
+                raise ValueError(f"{name} must be a non-empty string or null, got {value!r}.")
+            if value is not None:
+                setattr(self, name, str(value))
+        if not isinstance(self.wandb_project, str) or not self.wandb_project:
+            raise ValueError(
+                f"wandb_project must be a non-empty string, got {self.wandb_project!r}."
+            )
+        self.checkpoint_every = _check_int("checkpoint_every", self.checkpoint_every, 0)
+        self.resume = _check_bool("resume", self.resume)
+        _check_choice("backend", self.backend, BACKENDS)
+        self.progress = _check_bool("progress", self.progress)
+        self.plot = _check_bool("plot", self.plot)
+
+    @property
+    def loggers(self) -> list[str]:
+        """The logger names, without ``'none'``."""
+        return [n for n in self.logger if n != "none"]
+
+
+@dataclass
+class ExperimentConfig:
+    """One configuration to run: what to train (``netpg``) and how (``run``)."""
+
+    netpg: NetPGConfig = field(default_factory=NetPGConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.netpg, Mapping):
+            self.netpg = NetPGConfig(**self.netpg)
+        if isinstance(self.run, Mapping):
+            self.run = RunConfig(**self.run)
+        if not isinstance(self.netpg, NetPGConfig) or not isinstance(self.run, RunConfig):
+            raise TypeError("ExperimentConfig takes a NetPGConfig and a RunConfig (or dicts).")
+
+    @property
+    def exp_name(self) -> str:
+        """``run.exp_name``, or one derived from the NetPG config."""
+        return self.run.exp_name or f"{self.group_name}_s{self.netpg.seed}"
+
+    @property
+    def group_name(self) -> str:
+        """``run.wandb_group``, or the configuration's name without the seed."""
+        if self.run.wandb_group:
+            return self.run.wandb_group
+        c = self.netpg
+        topo = c.topology if c.policy == "coupled" else "none"
+        return f"newsvendor_{c.policy}_{c.estimator}_{topo}"
+
+    @property
+    def output_dir(self) -> Path:
+        return Path(self.run.output_dir or Path("runs") / self.exp_name)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """The effective config (names resolved), as plain data: ``{"netpg": ..., "run": ...}``."""
+        run = dataclasses.asdict(self.run)
+        run.update(
+            exp_name=self.exp_name, wandb_group=self.group_name, output_dir=str(self.output_dir)
+        )
+        return {"netpg": dataclasses.asdict(self.netpg), "run": run}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ExperimentConfig:
+        """From nested ``{"netpg": ..., "run": ...}`` or flat ``{field: value}`` data."""
+        sections = _split_sections(data, source="config")
+        return cls(NetPGConfig(**sections["netpg"]), RunConfig(**sections["run"]))
+
+    def save(self, directory: str | os.PathLike) -> tuple[Path, Path]:
+        """Write ``config.yaml`` and ``config.json`` into ``directory``; returns both paths."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        data = self.to_dict()
+        yml, js = directory / "config.yaml", directory / "config.json"
+        yml.write_text(yaml.safe_dump(data, sort_keys=False))
+        js.write_text(json.dumps(data, indent=2) + "\n")
+        return yml, js
+
+
+# ---------------------------------------------------------------------- files
+_SECTIONS: dict[str, type] = {"netpg": NetPGConfig, "run": RunConfig}
+
+
+def _field_names(cls: type) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+def _split_sections(data: Mapping[str, Any], *, source: str) -> dict[str, dict[str, Any]]:
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{source} must hold a mapping, got {type(data).__name__}.")
+    owner = {name: sec for sec, cls in _SECTIONS.items() for name in _field_names(cls)}
+    out: dict[str, dict[str, Any]] = {sec: {} for sec in _SECTIONS}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            if not isinstance(value, Mapping):
+                raise ValueError(f"{source}: section {key!r} must be a mapping, got {value!r}.")
+            for sub, v in value.items():
+                if sub not in _field_names(_SECTIONS[key]):
+                    raise ValueError(
+                        f"{source}: unknown field {key}.{sub}; valid fields are "
+                        f"{_field_names(_SECTIONS[key])}."
+                    )
+                out[key][sub] = v
+        elif key in owner:
+            out[owner[key]][key] = value
+        else:
+            raise ValueError(
+                f"{source}: unknown field {key!r}; valid fields are {sorted(owner)} "
+                f"(or the sections {list(_SECTIONS)})."
+            )
+    return out
+
+
+def load_config_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
+    """Read a YAML (``.yaml``/``.yml``) or JSON file into ``{"netpg": {...}, "run": {...}}``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--config {path}: no such file.")
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as err:
+        raise ValueError(f"--config {path}: cannot parse: {err}") from err
+    return _split_sections(data or {}, source=str(path))
+
+
+# ------------------------------------------------------------------------ CLI
+#: Short flags users expect, beside the ``--field-name`` ones.
+_ALIASES: dict[str, tuple[str, ...]] = {
+    "n_replications": ("--replications",),
+    "n_iterations": ("--iterations",),
+    "n_agents": ("--agents",),
+}
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (``{field: text}``), read from its source."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):  # no source (frozen app): no help texts
+        return {}
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(nxt, ast.Expr)
+            and isinstance(nxt.value, ast.Constant)
+            and isinstance(nxt.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory()  # type: ignore[misc]
+
+
+def _add_field(group, f: dataclasses.Field, hint: Any, doc: str, default: Any) -> None:
+    flags = (*_ALIASES.get(f.name, ()), f"--{f.name.replace('_', '-')}")
+    kw: dict[str, Any] = {"dest": f.name, "default": argparse.SUPPRESS}
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is list:
+        kw.update(nargs="+", choices=typing.get_args(args[0]) or None, metavar="NAME")
+    elif hint is bool:
+        kw["action"] = argparse.BooleanOptionalAction
+    elif origin is Literal or "choices" in f.metadata:
+        kw["choices"] = f.metadata.get("choices") or args
+    else:
+        base = next((a for a in args if a is not type(None)), hint) if args else hint
+        kw["type"] = {int: int, float: float, str: str}.get(base, str)
+        kw["metavar"] = {int: "INT", float: "FLOAT"}.get(base, "TEXT")
+    text = doc if default is None else f"{doc} (default: {default})".strip()
+    kw["help"] = text.replace("%", "%%")  # argparse %-formats help strings
+    group.add_argument(*flags, **kw)
+
+
+def build_parser(
+    *, description: str | None = None, defaults: Mapping[str, Any] | None = None
+) -> argparse.ArgumentParser:
+    """An argparse parser with one flag per field of :class:`NetPGConfig` and :class:`RunConfig`.
+
+    ``defaults`` overrides field defaults (shown in ``--help``), e.g. an example's
+    smaller ``n_replications``. Unset flags are absent from the parsed namespace,
+    so that a ``--config`` file is only overridden by flags actually given.
+    """
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="YAML or JSON file of fields (flat, or sections 'netpg:' and 'run:'); flags override it",
+    )
+    for sec, cls in _SECTIONS.items():
+        group = parser.add_argument_group(f"{sec} ({cls.__name__})", cls.__doc__)
+        hints, docs = typing.get_type_hints(cls), field_docs(cls)
+        for f in dataclasses.fields(cls):
+            default = (defaults or {}).get(f.name, _field_default(f))
+            _add_field(group, f, hints[f.name], docs.get(f.name, ""), default)
+    return parser
+
+
+def parse_args(
+    argv: Sequence[str] | None = None,
+    *,
+    defaults: Mapping[str, Any] | None = None,
+    description: str | None = None,
+) -> ExperimentConfig:
+    """The effective config: ``defaults`` < ``--config`` file < command-line flags."""
+    parser = build_parser(description=description, defaults=defaults)
+    ns = vars(parser.parse_args(argv))
+    file = ns.pop("config")
+    merged = _split_sections(dict(defaults or {}), source="defaults")
+    if file is not None:
+        for sec, values in load_config_file(file).items():
+            merged[sec].update(values)
+    for sec, values in _split_sections(ns, source="command line").items():
+        merged[sec].update(values)
+    try:
+        return ExperimentConfig(NetPGConfig(**merged["netpg"]), RunConfig(**merged["run"]))
+    except ValueError as err:
+        parser.error(str(err))
+        raise  # unreachable: parser.error exits

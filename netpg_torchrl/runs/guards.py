@@ -1,0 +1,108 @@
+"""Numerical guards: stop a run at the first NaN/inf, saying where it appeared.
+
+A diverging replication (too large ``alpha_0``, a bad custom env) otherwise turns
+silently into NaN curves and NaN checkpoints. :class:`FiniteGuard` is a
+:class:`~netpg_torchrl.trainers.NetPGTrainer` hook (``trainer.guard = FiniteGuard()``)
+that checks, after each iteration, the true parameters and the beliefs in the
+parameter copies, their gradients and the per-replication metrics, and raises
+:class:`NonFiniteError` naming the iteration, the replication(s) and the tensor.
+The run layer then stops without overwriting the last good checkpoint.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from tensordict import TensorDictBase
+
+from netpg_torchrl.modules.beliefs import diagonal_mask
+
+__all__ = ["FiniteGuard", "NonFiniteError", "check_finite", "trainer_tensors"]
+
+
+class NonFiniteError(FloatingPointError):
+    """NaN or inf in a training tensor.
+
+    Attributes:
+        iteration: the iteration ``t`` (1-based) whose update produced it.
+        failures: ``{tensor name: [replication indices]}``, in check order.
+    """
+
+    def __init__(self, iteration: int, failures: Mapping[str, list]):
+        self.iteration = int(iteration)
+        self.failures = dict(failures)
+        parts = "; ".join(
+            f"{name} in replication(s) {reps}" for name, reps in self.failures.items()
+        )
+        super().__init__(
+            f"non-finite values (NaN/inf) at iteration {self.iteration}: {parts}. "
+            "The last checkpoint was kept; lower alpha0, or check the env's rewards."
+        )
+
+
+def _bad_replications(x: torch.Tensor, rep_ndim: int) -> list:
+    bad = ~torch.isfinite(x)
+    if rep_ndim == 0:
+        return [0] if bool(bad.any()) else []
+    per_rep = bad.reshape(*x.shape[:rep_ndim], -1).any(-1)
+    idx = per_rep.nonzero()
+    return [int(i[0]) if rep_ndim == 1 else tuple(int(j) for j in i) for i in idx]
+
+
+def check_finite(
+    tensors: Mapping[str, torch.Tensor | None], *, iteration: int, rep_ndim: int
+) -> None:
+    """Raise :class:`NonFiniteError` if any tensor (leading dims ``[*R]``) has NaN/inf."""
+    failures = {}
+    for name, x in tensors.items():
+        if x is None or not x.is_floating_point():
+            continue
+        if bool(torch.isfinite(x).all()):  # the common case: one reduction
+            continue
+        failures[name] = _bad_replications(x, rep_ndim)
+    if failures:
+        raise NonFiniteError(iteration, failures)
+
+
+def trainer_tensors(trainer, metrics: TensorDictBase) -> dict[str, torch.Tensor | None]:
+    """The tensors :class:`FiniteGuard` checks, by the name an error reports.
+
+    ``copies[key] (parameters)`` is the diagonal (each agent's own ``theta_i``),
+    ``copies[key] (beliefs)`` the off-diagonal ``hat theta^i_j``, ``copies[key].grad``
+    the gradient of the last update; then every metric (``reward``, ...). A trainer
+    that keeps its state otherwise (e.g. a fused engine) can define
+    ``guard_tensors(metrics) -> {name: [*R, ...] tensor}`` instead of ``copies``.
+    """
+    custom = getattr(trainer, "guard_tensors", None)
+    if callable(custom):
+        return dict(custom(metrics))
+    copies = trainer.copies
+    nb = copies.batch_dims
+    n = copies.batch_size[-1]
+    out: dict[str, torch.Tensor | None] = {}
+    for key, leaf in copies.items(include_nested=True, leaves_only=True):
+        name = f"copies[{key!r}]"
+        diag = diagonal_mask(n, leaf.ndim - nb, leaf.device)
+        data = leaf.detach()
+        # Zero out the other part instead of indexing, so the replication dims stay leading.
+        out[f"{name} (parameters)"] = torch.where(diag, data, 0.0)
+        out[f"{name} (beliefs)"] = torch.where(diag, 0.0, data)
+        out[f"{name}.grad"] = leaf.grad
+    for key, value in metrics.items(include_nested=True, leaves_only=True):
+        out[key if isinstance(key, str) else "/".join(key)] = value
+    return out
+
+
+class FiniteGuard:
+    """Trainer hook: raise :class:`NonFiniteError` when an iteration produced NaN/inf."""
+
+    def __call__(self, trainer, metrics: TensorDictBase) -> None:
+        check_finite(
+            trainer_tensors(trainer, metrics),
+            iteration=trainer.iteration,
+            rep_ndim=len(metrics.batch_size),
+        )
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
