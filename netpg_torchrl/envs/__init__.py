@@ -2,10 +2,11 @@
 
 from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame, exact_value, joint_actions
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
-from netpg_torchrl.envs.newsvendor_math import newsvendor_reward, newsvendor_step
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, newsvendor_reward, newsvendor_step
 from netpg_torchrl.envs.pettingzoo_newsvendor import NewsvendorParallelEnv
 
 __all__ = [
+    "NewsvendorParams",
     "newsvendor_step",
     "newsvendor_reward",
     "NewsvendorEnv",

@@ -7,7 +7,6 @@ specs, keys, validation, resets and batching around
 
 from __future__ import annotations
 
-import math
 import numbers
 from collections.abc import Sequence
 
@@ -16,65 +15,12 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from netpg_torchrl.envs.newsvendor_math import newsvendor_step
+from netpg_torchrl.envs.newsvendor_math import newsvendor_step, validate_newsvendor_params
 
 __all__ = ["NewsvendorEnv", "validate_newsvendor_params"]
 
 _ACTION_KEY = ("agents", "action")
 _INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
-
-
-def validate_newsvendor_params(
-    *,
-    n_agents,
-    demand,
-    opportunity_cost,
-    inventory_cost,
-    initial_inventory,
-    max_steps,
-) -> None:
-    """Raise a ``ValueError`` naming the first bad game parameter.
-
-    Shared by :class:`NewsvendorEnv` and the PettingZoo env so that both reject
-    the same inputs with the same messages.
-    """
-    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral):
-        raise ValueError(
-            f"n_agents must be an integer >= 2, got {n_agents!r} of type "
-            f"{type(n_agents).__name__}; pass e.g. n_agents=5."
-        )
-    if n_agents < 2:
-        raise ValueError(
-            f"n_agents must be >= 2 (the game needs at least two suppliers), got "
-            f"n_agents={n_agents}; pass e.g. n_agents=5."
-        )
-    for name, value, positive in (
-        ("demand", demand, True),
-        ("opportunity_cost", opportunity_cost, False),
-        ("inventory_cost", inventory_cost, False),
-        ("initial_inventory", initial_inventory, False),
-    ):
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise ValueError(f"{name} must be a real number, got {value!r}.")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {name}={value}.")
-        if positive and value <= 0:
-            raise ValueError(
-                f"{name} must be > 0, got {name}={value}; pass a positive value such as {name}=1.0."
-            )
-        if not positive and value < 0:
-            raise ValueError(
-                f"{name} must be >= 0, got {name}={value}; pass a non-negative value "
-                f"(0 switches this term off)."
-            )
-    if max_steps is not None:
-        if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral):
-            raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}.")
-        if max_steps < 1:
-            raise ValueError(
-                f"max_steps must be >= 1, got max_steps={max_steps}; pass a positive "
-                f"episode length or max_steps=None for no truncation."
-            )
 
 
 class NewsvendorEnv(EnvBase):

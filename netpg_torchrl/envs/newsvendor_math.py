@@ -22,9 +22,43 @@ pre-step state and the joint action, as the Markov game of Section II needs.
 
 from __future__ import annotations
 
+import math
+import numbers
+from dataclasses import asdict, dataclass
+
 import torch
 
-__all__ = ["newsvendor_step", "newsvendor_reward"]
+__all__ = ["NewsvendorParams", "newsvendor_reward", "newsvendor_step", "validate_newsvendor_params"]
+
+
+@dataclass(frozen=True)
+class NewsvendorParams:
+    """The game's parameters (Section V, "Numerical Setup"), validated on construction.
+
+    Defaults are the paper's: ``N = 5``, ``D = 1``, ``c_o = 0.3``, ``c_s = 0.1``, ``s_i0 = 1``.
+    """
+
+    n_agents: int = 5
+    demand: float = 1.0
+    opportunity_cost: float = 0.3
+    inventory_cost: float = 0.1
+    initial_inventory: float = 1.0
+
+    def __post_init__(self) -> None:
+        validate_newsvendor_params(**asdict(self), max_steps=None)
+
+    @property
+    def max_inventory(self) -> float:
+        """Inventories stay in ``[0, max(D, s_0)]`` (eq. ``eq_inv_dy``)."""
+        return max(float(self.demand), float(self.initial_inventory))
+
+    def step_kwargs(self) -> dict[str, float]:
+        """The keyword arguments of :func:`newsvendor_step`."""
+        return dict(
+            demand=float(self.demand),
+            opportunity_cost=float(self.opportunity_cost),
+            inventory_cost=float(self.inventory_cost),
+        )
 
 
 def newsvendor_step(
@@ -83,3 +117,56 @@ def newsvendor_reward(
     return -(opportunity_cost / n_agents) * mismatch - (
         inventory_cost / n_agents
     ) * next_inventory.sum(-1)
+
+
+def validate_newsvendor_params(
+    *,
+    n_agents,
+    demand,
+    opportunity_cost,
+    inventory_cost,
+    initial_inventory,
+    max_steps,
+) -> None:
+    """Raise a ``ValueError`` naming the first bad game parameter.
+
+    Shared by :class:`NewsvendorEnv` and the PettingZoo env so that both reject
+    the same inputs with the same messages.
+    """
+    if isinstance(n_agents, bool) or not isinstance(n_agents, numbers.Integral):
+        raise ValueError(
+            f"n_agents must be an integer >= 2, got {n_agents!r} of type "
+            f"{type(n_agents).__name__}; pass e.g. n_agents=5."
+        )
+    if n_agents < 2:
+        raise ValueError(
+            f"n_agents must be >= 2 (the game needs at least two suppliers), got "
+            f"n_agents={n_agents}; pass e.g. n_agents=5."
+        )
+    for name, value, positive in (
+        ("demand", demand, True),
+        ("opportunity_cost", opportunity_cost, False),
+        ("inventory_cost", inventory_cost, False),
+        ("initial_inventory", initial_inventory, False),
+    ):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"{name} must be a real number, got {value!r}.")
+        if not math.isfinite(value):
+            raise ValueError(f"{name} must be finite, got {name}={value}.")
+        if positive and value <= 0:
+            raise ValueError(
+                f"{name} must be > 0, got {name}={value}; pass a positive value such as {name}=1.0."
+            )
+        if not positive and value < 0:
+            raise ValueError(
+                f"{name} must be >= 0, got {name}={value}; pass a non-negative value "
+                f"(0 switches this term off)."
+            )
+    if max_steps is not None:
+        if isinstance(max_steps, bool) or not isinstance(max_steps, numbers.Integral):
+            raise ValueError(f"max_steps must be None or an integer >= 1, got {max_steps!r}.")
+        if max_steps < 1:
+            raise ValueError(
+                f"max_steps must be >= 1, got max_steps={max_steps}; pass a positive "
+                f"episode length or max_steps=None for no truncation."
+            )

@@ -8,9 +8,18 @@ benchmarks' synchronous reference all import from here, so no equation is writte
   logits, with the floored exp helpers that keep torch's CPU ``exp`` on its fast path;
 * :mod:`~netpg_torchrl.functional.score` -- the closed-form score of the paper's policy;
 * :mod:`~netpg_torchrl.functional.returns` -- ``hat R_i`` (eqs. ``eq_r_info``-``eq_r_end_2``)
-  and the gradient's unbiased scale ``1/(1-gamma)``.
+  and the gradient's unbiased scale ``1/(1-gamma)``;
+* :mod:`~netpg_torchrl.functional.schedule` -- ``alpha_t = alpha_0 / t^beta`` (Assumption ``as_step``);
+* :mod:`~netpg_torchrl.functional.metrics` -- the reported metrics, the gradient norm and
+  the belief error.
 """
 
+from netpg_torchrl.functional.metrics import (
+    METRICS,
+    belief_error_from_sq,
+    belief_sq_distance,
+    mean_holder_norm,
+)
 from netpg_torchrl.functional.policy import (
     EXP_FLOOR,
     floored_logsumexp,
@@ -20,9 +29,16 @@ from netpg_torchrl.functional.policy import (
     others_index,
 )
 from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
+from netpg_torchrl.functional.schedule import check_beta, step_size
 from netpg_torchrl.functional.score import paper_features_bl, paper_score_bl
 
 __all__ = [
+    "METRICS",
+    "belief_error_from_sq",
+    "belief_sq_distance",
+    "check_beta",
+    "mean_holder_norm",
+    "step_size",
     "ESTIMATORS",
     "EXP_FLOOR",
     "estimate_return",

@@ -47,45 +47,7 @@ __all__ = [
     "write_results",
 ]
 
-#: Normal quantile of the two-sided 95% band.
-CI_Z = 1.96
-#: The paper's smoothing of Fig. ``fig_netvsind``: "exponential moving average with update rate 0.05".
-EMA_RATE = 0.05
-
-
-# ------------------------------------------------------------------- statistics
-def ci_band(x: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(mean, low, high)`` over ``dim``: ``mean -+ 1.96 sd / sqrt(n)`` (zero width if ``n = 1``)."""
-    x = x.to(torch.float64)
-    n = x.shape[dim]
-    mean = x.mean(dim)
-    half = CI_Z * x.std(dim, correction=1) / math.sqrt(n) if n > 1 else torch.zeros_like(mean)
-    return mean, mean - half, mean + half
-
-
-def summarize(metrics: TensorDictBase) -> dict[str, float]:
-    """``{"m/mean", "m/ci_low", "m/ci_high"}`` for every metric ``m`` of a ``[*R]`` TensorDict."""
-    out = {}
-    for key, value in metrics.items():
-        mean, low, high = ci_band(value.reshape(-1).detach())
-        out[f"{key}/mean"] = float(mean)
-        out[f"{key}/ci_low"] = float(low)
-        out[f"{key}/ci_high"] = float(high)
-    return out
-
-
-def ema(x: torch.Tensor, rate: float = EMA_RATE) -> torch.Tensor:
-    """Exponential moving average along dim 0: ``y_0 = x_0``, ``y_t = (1-rate) y_{t-1} + rate x_t``."""
-    if not 0.0 < rate <= 1.0:
-        raise ValueError(f"rate={rate} must lie in (0, 1].")
-    x = x.to(torch.float64)
-    out = torch.empty_like(x)
-    acc = x[0]
-    out[0] = acc
-    for t in range(1, x.shape[0]):  # T is small (thousands); a scan keeps it exact
-        acc = (1.0 - rate) * acc + rate * x[t]
-        out[t] = acc
-    return out
+from netpg_torchrl.runs.stats import CI_Z, EMA_RATE, ci_band, ema, summarize  # noqa: F401
 
 
 # ---------------------------------------------------------------------- loggers

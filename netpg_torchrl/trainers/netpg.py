@@ -9,25 +9,16 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from netpg_torchrl.functional.metrics import METRICS, mean_holder_norm
 from netpg_torchrl.modules.beliefs import _diag
 from netpg_torchrl.objectives.schedules import PolynomialDecay
 from netpg_torchrl.transforms.belief_error import belief_error
 
-__all__ = ["NetPGTrainer", "holder_gradient_norm", "METRICS"]
-
-#: Per-iteration metrics, each ``[*R]`` (one value per replication).
-METRICS: dict[str, str] = {
-    "reward": "mean over agents of the second-horizon return hat Q_i(s_T1, a_T1) (eq. eq_r_info)",
-    "return_estimate": "mean over agents of hat R_i, the estimator's value (q, advantage or td)",
-    "grad_norm": "(1/N) sum_i ||hat(nabla)_i u_i||, the stochastic gradient norm (eq. eq_def_sg)",
-    "belief_error": "1/(N(N-1)) sum_i sum_{j!=i} ||theta_j - hat(theta)^i_j|| after consensus",
-    "alpha": "the step size alpha_t = alpha_0 / t^beta used at this iteration",
-    "env_steps": "environment steps (all lanes) spent by this iteration's collection",
-}
+__all__ = ["METRICS", "NetPGTrainer", "holder_gradient_norm", "holder_gradient_sq_norm"]
 
 
-def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
-    """``||grad of theta_i||`` for each holder, from the ``.grad`` of the copies' diagonal: ``[*R, N]``."""
+def holder_gradient_sq_norm(copies: TensorDictBase) -> torch.Tensor:
+    """``||grad of theta_i||^2`` for each holder, from the ``.grad`` of the copies' diagonal: ``[*R, N]``."""
     total = None
     nb = copies.batch_dims
     for leaf in copies.values(include_nested=True, leaves_only=True):
@@ -38,7 +29,12 @@ def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
         total = sq if total is None else total + sq
     if total is None:
         raise RuntimeError("no gradient on the parameter copies: call loss.backward() first.")
-    return total.sqrt()
+    return total
+
+
+def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
+    """``||grad of theta_i||`` for each holder: ``[*R, N]``."""
+    return holder_gradient_sq_norm(copies).sqrt()
 
 
 def _module_state(module) -> dict[str, Any] | None:
@@ -194,7 +190,7 @@ class NetPGTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         out = self.loss(batch)
         out["loss_netpg"].backward()
-        grad_norm = holder_gradient_norm(self.copies).mean(-1)
+        grad_norm = mean_holder_norm(holder_gradient_sq_norm(self.copies), -1)
         alpha = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()

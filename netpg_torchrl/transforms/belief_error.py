@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
+from netpg_torchrl.functional.metrics import belief_error_from_sq, belief_sq_distance
+
 __all__ = ["belief_error", "belief_sq_distances"]
 
 
@@ -33,10 +35,7 @@ def belief_sq_distances(copies: TensorDictBase) -> torch.Tensor:
     total: torch.Tensor | None = None
     # A loop over leaves (parameter tensors), not over agents or replications.
     for leaf in copies.values(include_nested=True, leaves_only=True):
-        # Owners' true parameters theta_j = copies[..., j, j, *P], shaped [*R, 1, N, *P]
-        # so they broadcast over the holder dim.
-        own = leaf.diagonal(dim1=b - 2, dim2=b - 1).movedim(-1, b - 2).unsqueeze(b - 2)
-        sq = (leaf - own).square().reshape(*bs, -1).sum(-1)
+        sq = belief_sq_distance(leaf, b)
         total = sq if total is None else total + sq
     if total is None:
         return torch.zeros(bs, device=copies.device)
@@ -50,7 +49,4 @@ def belief_error(copies: TensorDictBase) -> torch.Tensor:
     finite gradient at zero error). Zero when ``N = 1`` (no pairs).
     """
     with torch.no_grad():
-        dist = belief_sq_distances(copies).sqrt()
-        n = copies.batch_size[-1]
-        # The diagonal is exactly zero, so summing everything sums over j != i.
-        return dist.sum((-2, -1)) / max(n * (n - 1), 1)
+        return belief_error_from_sq(belief_sq_distances(copies))
