@@ -1,0 +1,221 @@
+"""A trial: one (settings, algorithm, env, seed) -> result dict, a plain picklable function.
+
+Trials are what a pool (or, later, Ray) runs: :func:`plan_trials` lists them,
+:func:`run_trial_record` runs one and never raises (errors are recorded), and
+:func:`~netpg_torchrl.runs.comparison.summary.aggregate` reads their records.
+
+==============  ==========  ========================================================
+algorithm       env         what runs
+==============  ==========  ========================================================
+netpg, ind      newsvendor  fused engine, ``settings.seeds`` replications (``seed``
+                            seeds the engine)
+netpg           balance     drop-in TorchRL trainer, ``settings.seeds`` replications
+ippo, mappo     both        one :class:`PPOTrainer` seeded ``seed``
+refs            both        the reference policies (random, optimum / heuristic)
+==============  ==========  ========================================================
+"""
+
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import asdict
+
+import torch
+
+from netpg_torchrl.baselines import PPOConfig, PPOTrainer
+from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
+from netpg_torchrl.graphs import graph_from_name
+from netpg_torchrl.runs.comparison.drivers import DropinNetPGDriver, FusedNetPGDriver, PPODriver
+from netpg_torchrl.runs.comparison.envs import (
+    NEWSVENDOR,
+    balance_fn,
+    nv_eval_fn,
+    nv_train_fn,
+    references,
+)
+from netpg_torchrl.runs.comparison.progress import run_on_progress
+from netpg_torchrl.runs.comparison.settings import ComparisonSettings
+
+__all__ = [
+    "REFERENCES",
+    "plan_trials",
+    "ppo_config",
+    "run_trial",
+    "run_trial_record",
+    "trial_kind",
+    "trial_name",
+]
+
+#: The pseudo-algorithm of a trial that evaluates the reference policies of an env.
+REFERENCES = "refs"
+_KIND_ORDER = {"fused": 0, "dropin": 1, "ppo": 2, "refs": 3}  # longest first, for the pool
+
+
+def trial_kind(algorithm: str, env: str) -> str:
+    """``"fused"``, ``"dropin"``, ``"ppo"`` or ``"refs"``: which runner a trial needs."""
+    if env not in ("newsvendor", "balance"):
+        raise ValueError(f"env must be 'newsvendor' or 'balance', got env={env!r}.")
+    if algorithm == REFERENCES:
+        return "refs"
+    if algorithm in ("ippo", "mappo"):
+        return "ppo"
+    if algorithm in ("netpg", "ind") and env == "newsvendor":
+        return "fused"
+    if algorithm == "netpg":
+        return "dropin"
+    raise ValueError(
+        f"algorithm={algorithm!r} is not run on env={env!r}: use 'netpg', 'ippo', 'mappo' or "
+        f"{REFERENCES!r} (and 'ind' on newsvendor)."
+    )
+
+
+def trial_name(algorithm: str, env: str, seed: int) -> str:
+    """``env/algorithm`` (``/seed<k>`` for the one-seed PPO trials)."""
+    return f"{env}/{algorithm}" + (f"/seed{seed}" if algorithm in ("ippo", "mappo") else "")
+
+
+def plan_trials(settings: ComparisonSettings) -> list[tuple[str, str, int]]:
+    """Every ``(algorithm, env, seed)`` of a comparison, the longest kinds first."""
+    trials = []
+    if "balance" in settings.envs:
+        trials.append(("netpg", "balance", 0))
+        trials += [(a, "balance", k) for a in ("ippo", "mappo") for k in range(settings.seeds)]
+        trials.append((REFERENCES, "balance", 0))
+    if "newsvendor" in settings.envs:
+        trials += [("netpg", "newsvendor", 0), ("ind", "newsvendor", 0)]
+        trials += [(a, "newsvendor", k) for a in ("ippo", "mappo") for k in range(settings.seeds)]
+        trials.append((REFERENCES, "newsvendor", 0))
+    return sorted(trials, key=lambda t: _KIND_ORDER[trial_kind(t[0], t[1])])
+
+
+def ppo_config(overrides: dict, gamma: float, seed: int) -> PPOConfig:
+    """``PPOConfig`` defaults, the comparison's discount and seed, then ``overrides``."""
+    return PPOConfig(gamma=gamma, seed=seed, **overrides)
+
+
+def _result(env: str, algorithm: str, points, stopped, seeds, settings) -> dict:
+    return {
+        "env": env,
+        "algo": algorithm,
+        "runs": [
+            {"seed": seed, "points": pts, "stopped_by": stopped}
+            for seed, pts in zip(seeds, points, strict=True)
+        ],
+        "settings": settings,
+    }
+
+
+def _fused_trial(s: ComparisonSettings, algorithm: str, seed: int) -> dict:
+    """NetPG (coupled) or Ind on the newsvendor game: R = ``s.seeds`` replications, one engine."""
+    budget = s.newsvendor
+    coupled = algorithm == "netpg"
+    graph = graph_from_name("tv_star", NEWSVENDOR.n_agents, period=5) if coupled else None
+    alpha0 = s.alpha0[algorithm]
+    spec = FusedRunSpec(algorithm, coupled=coupled, alpha0=alpha0, beta=s.beta, graph=graph)
+    R = s.seeds
+    engine = FusedNewsvendorNetPG(
+        [spec], n_replications=R, estimator="advantage", gamma=budget.gamma,
+        seed=seed, **asdict(NEWSVENDOR),
+    )  # fmt: skip
+    points, stopped = run_on_progress(FusedNetPGDriver(engine, budget=budget), budget)
+    settings = {
+        "implementation": "FusedNewsvendorNetPG (fused engine; same algorithm as NetPGTrainer)",
+        "coupled": coupled,
+        "estimator": "advantage",
+        "topology": "tv_star (period 5, equal weights)" if coupled else None,
+        "alpha0": alpha0,
+        "beta": s.beta,
+        "gamma": budget.gamma,
+        "init": "theta ~ N(0, 0.3^2); beliefs: independent draws",
+        "replications_as_seeds": R,
+        "engine_seed": seed,
+        "timing": "wall/CPU time of the whole batched engine (R runs at once)",
+    }
+    seeds = [f"replication {r}" for r in range(R)]
+    return _result("newsvendor", algorithm, points, stopped, seeds, settings)
+
+
+def _dropin_trial(s: ComparisonSettings, seed: int) -> dict:
+    """NetPG through the drop-in builder on VMAS balance (R = ``s.seeds`` replications)."""
+    from netpg_torchrl.trainers import make_dropin_netpg
+
+    budget = s.balance
+    fn = balance_fn(s.balance_max_steps, s.balance_agents)
+    R = s.seeds
+    kw = dict(s.netpg_balance)
+    trainer = make_dropin_netpg(fn, n_replications=R, gamma=budget.gamma, seed=seed,
+                                verbose=False, **kw)  # fmt: skip
+    driver = DropinNetPGDriver(trainer, fn, n_replications=R, budget=budget)
+    try:
+        points, stopped = run_on_progress(driver, budget)
+    finally:
+        driver.close()
+    settings = {
+        "implementation": "make_dropin_netpg (TorchRL pipeline; coupled tanh-Gaussian MLP heads)",
+        "estimator": trainer.estimator,
+        "estimator_reason": trainer.estimator_reason,
+        "gamma": budget.gamma,
+        "replications_as_seeds": R,
+        "engine_seed": seed,
+        "tuned": False,
+        **{k: (v if isinstance(v, int | float | str) else repr(v)) for k, v in kw.items()},
+        "timing": "wall/CPU time of the whole batched trainer (R runs at once)",
+    }
+    seeds = [f"replication {r}" for r in range(R)]
+    return _result("balance", "netpg", points, stopped, seeds, settings)
+
+
+def _ppo_trial(s: ComparisonSettings, algorithm: str, env: str, seed: int) -> dict:
+    """One IPPO / MAPPO run (one seed) on ``env``."""
+    budget = s.budget(env)
+    if env == "newsvendor":
+        train_fn, eval_fn = nv_train_fn, nv_eval_fn()
+    else:
+        train_fn = eval_fn = balance_fn(s.balance_max_steps, s.balance_agents)
+    trainer = PPOTrainer(train_fn, ppo_config(s.ppo, budget.gamma, seed), algorithm=algorithm)
+    driver = PPODriver(trainer, eval_fn, budget=budget)
+    try:
+        points, stopped = run_on_progress(driver, budget)
+    finally:
+        driver.close()
+    settings = {"implementation": f"PPOTrainer(algorithm={algorithm!r})", **trainer.cfg.to_dict()}
+    return _result(env, algorithm, points, stopped, [seed], settings)
+
+
+def run_trial(settings: ComparisonSettings, algorithm: str, env: str, seed: int) -> dict:
+    """Run one trial; ``{"env", "algo", "runs": [{"seed", "points", "stopped_by"}], "settings"}``.
+
+    A references trial (``algorithm="refs"``) returns ``{"env", "refs"}``. Raises on
+    failure (see :func:`run_trial_record` for the recording variant).
+    """
+    kind = trial_kind(algorithm, env)
+    if kind == "fused":
+        return _fused_trial(settings, algorithm, seed)
+    if kind == "dropin":
+        return _dropin_trial(settings, seed)
+    if kind == "ppo":
+        return _ppo_trial(settings, algorithm, env, seed)
+    return {"env": env, "refs": references(settings, env)}
+
+
+def run_trial_record(settings: ComparisonSettings, algorithm: str, env: str, seed: int) -> dict:
+    """:func:`run_trial` on one torch thread, with ``job`` (its name) and ``job_s`` (wall s).
+
+    An exception becomes ``{"env", "algo", "kind", "error", "traceback"}`` so that one
+    failing trial does not lose the others.
+    """
+    torch.set_num_threads(1)  # CPU time is the budget's yardstick: one thread per trial
+    t0 = time.perf_counter()
+    try:
+        out = run_trial(settings, algorithm, env, seed)
+    except Exception as exc:  # noqa: BLE001 - reported in the outputs
+        try:
+            kind = trial_kind(algorithm, env)
+        except ValueError:
+            kind = None
+        out = {"env": env, "algo": None if algorithm == REFERENCES else algorithm, "kind": kind,
+               "error": f"{exc!r}", "traceback": traceback.format_exc()}  # fmt: skip
+    out["job_s"] = time.perf_counter() - t0
+    out["job"] = trial_name(algorithm, env, seed)
+    return out
