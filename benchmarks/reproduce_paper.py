@@ -30,7 +30,9 @@ the library's default ``unbiased_scale=True`` multiplies by ``1/(1-gamma) = 20``
 is the same as alpha_0 in {200, 20, 2} here (``--unbiased-scale`` runs that grid).
 
 Curves: per-replication exponential moving average with rate 0.05, then the mean and a
-95% confidence band over replications (mean +- 1.96 sd / sqrt(R)). Outputs in --out:
+95% confidence band over replications (mean +- 1.96 sd / sqrt(R)): the run layer's
+``netpg_torchrl.runs.stats.ema`` and ``ci_band``, drawn by ``runs.plotting.plot_ema_band``,
+as for ``examples/newsvendor_netpg.py``'s ``metrics.png``. Outputs in --out:
 one PNG per figure, `metrics.csv` (per iteration and configuration: mean and CI of every
 metric, raw and smoothed), `summary.json` (final values with CIs, the alpha_0 selection,
 the claims table, timings).
@@ -39,8 +41,8 @@ the claims table, timings).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import math
 import multiprocessing as mp
 import os
 import sys
@@ -52,31 +54,25 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams  # noqa: E402
 from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec  # noqa: E402
 from netpg_torchrl.graphs import graph_from_name  # noqa: E402
+from netpg_torchrl.runs.plotting import plot_ema_band  # noqa: E402
+from netpg_torchrl.runs.stats import EMA_RATE, ci_band, ema  # noqa: E402
 
 ESTIMATORS = ("q", "advantage", "td")
 ALPHAS = (10.0, 1.0, 0.1)
 TOPOLOGIES = ("complete", "ring", "star", "tv_ring", "tv_star")
 METRIC_NAMES = ("reward", "return_estimate", "grad_norm", "belief_error")
 LABEL = {"q": "Q", "advantage": "Adv", "td": "TD"}
+#: The game of Section V's "Numerical Setup" (N=5, D=1, c_o=0.3, c_s=0.1, s_i0=1).
+GAME = NewsvendorParams(n_agents=5)
+GAMMA = 0.95
 
-
-def ema(x: torch.Tensor, rate: float = 0.05) -> torch.Tensor:
-    """Exponential moving average along dim 0: ``m_t = (1 - rate) m_{t-1} + rate x_t``, ``m_0 = x_0``."""
-    out = torch.empty_like(x)
-    m = x[0].clone()
-    for t in range(x.shape[0]):
-        m = m if t == 0 else (1 - rate) * m + rate * x[t]
-        out[t] = m
-    return out
-
-
-def band(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Mean and 95% CI over the last dim (replications)."""
-    mean = x.mean(-1)
-    half = 1.96 * x.std(-1) / math.sqrt(x.shape[-1]) if x.shape[-1] > 1 else torch.zeros_like(mean)
-    return mean, mean - half, mean + half
+#: ``band(x)``: mean and 95% CI over the last dim (replications), ``ci_band(x, dim=-1)``.
+#: ``ema`` and ``ci_band`` compute in float64; the engine's metrics are float64 already
+#: (tests/test_reproduce_paper.py checks), so metrics.csv and summary.json keep their bytes.
+band = ci_band
 
 
 def run_group(job: dict) -> dict:
@@ -98,8 +94,8 @@ def run_group(job: dict) -> dict:
     engine = FusedNewsvendorNetPG(
         specs,
         n_replications=job["R"],
-        gamma=0.95,
-        n_agents=job["n_agents"],
+        gamma=GAMMA,
+        **dataclasses.asdict(dataclasses.replace(GAME, n_agents=job["n_agents"])),
         seed=job["seed"],
         unbiased_scale=job["unbiased_scale"],
         update_every=8,
@@ -312,12 +308,7 @@ def plot(out: Path, results: dict, best: dict, topo_names: dict) -> list[str]:
     import matplotlib.pyplot as plt
 
     def curve(ax, series, label, log=False):
-        mean, lo, hi = band(ema(series))
-        x = torch.arange(1, mean.shape[0] + 1)
-        ax.plot(x, mean, label=label, lw=1.2)
-        ax.fill_between(x, lo, hi, alpha=0.25)
-        if log:
-            ax.set_yscale("log")
+        plot_ema_band(ax, series, rate=EMA_RATE, label=label, lw=1.2, log=log)
 
     def save(fig, axes, name: str) -> str:
         for ax in axes:
@@ -434,7 +425,7 @@ def main(argv=None) -> dict:
     if not figs <= {1, 2, 3}:
         p.error(f"--figures must list 1, 2 and/or 3, got {args.figures!r}")
     args.out.mkdir(parents=True, exist_ok=True)
-    R, T, N = args.replications, args.iterations, 5
+    R, T, N = args.replications, args.iterations, GAME.n_agents
     t_start = time.perf_counter()
 
     # ---- one stage: Figure 1's 18 configurations, and Figure 3's other topologies for
@@ -489,11 +480,11 @@ def main(argv=None) -> dict:
     doc = {
         "setup": {
             "N": N,
-            "D": 1.0,
-            "c_o": 0.3,
-            "c_s": 0.1,
-            "s_i0": 1.0,
-            "gamma": 0.95,
+            "D": GAME.demand,
+            "c_o": GAME.opportunity_cost,
+            "c_s": GAME.inventory_cost,
+            "s_i0": GAME.initial_inventory,
+            "gamma": GAMMA,
             "T_f": T,
             "replications": R,
             "init_std": 0.3,

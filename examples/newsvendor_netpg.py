@@ -18,7 +18,9 @@ Writes into ``--output-dir`` (default ``runs/<exp_name>``): ``config.yaml/json``
 norm and belief error; EMA smoothing with rate 0.05 as in the paper, 95% bands
 over replications), ``checkpoint.pt`` and the offline W&B run (``wandb sync`` it).
 Ctrl-C / SIGTERM saves a checkpoint and exits with 128 + signal; ``--resume``
-continues bit-identically. All logic lives in ``netpg_torchrl.runs.experiment``.
+continues bit-identically. ``--backend fused`` runs the fast engine instead (the whole
+run in one go: no checkpoints, no ``--resume``). All logic lives in ``netpg_torchrl.runs``:
+the run loop in ``runs.experiment``, the two engines behind it in ``runs.backends``.
 """
 
 from __future__ import annotations

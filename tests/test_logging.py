@@ -108,3 +108,38 @@ def test_per_replication_files(tmp_path):
 def test_tensorboard_missing_is_explained(tmp_path):
     with pytest.raises(ImportError, match="pip install tensorboard"):
         make_loggers(["tensorboard"], exp_name="x", output_dir=tmp_path, config={})
+
+
+def test_logging_module_re_exports_the_split_modules():
+    """runs.logging (and the older trainers.logging) keep every name, private ones too."""
+    from netpg_torchrl.runs import loggers, plotting, results, stats, wandb_offline
+    from netpg_torchrl.runs import logging as old
+
+    assert old.make_loggers is loggers.make_loggers and old.MetricLogger is loggers.MetricLogger
+    assert old.write_results is results.write_results and old.plot_metrics is plotting.plot_metrics
+    assert old.ci_band is stats.ci_band and old.ema is stats.ema and old.EMA_RATE == 0.05
+    assert old.read_wandb_offline_run is wandb_offline.read_wandb_offline_run
+    assert old._flat is loggers._flat and old._wandb_records is wandb_offline._wandb_records
+    assert old._PLOT_PANELS is plotting._PLOT_PANELS
+    with pytest.raises(AttributeError, match="no attribute '_nothing'"):
+        old._nothing  # noqa: B018
+    for name in old.__all__:
+        assert getattr(old, name) is not None, name
+
+
+def test_plot_ema_band_draws_the_ema_mean_and_band():
+    from matplotlib.figure import Figure
+
+    from netpg_torchrl.runs.plotting import plot_ema_band
+
+    x = torch.randn(12, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    ax = Figure().subplots()
+    plot_ema_band(ax, x, rate=0.1, first_step=5, label="m", log=False)
+    (line,) = ax.get_lines()
+    acc, means = x[0].tolist(), []
+    for t in range(12):  # the EMA of each replication, then the mean over them
+        acc = x[0].tolist() if t == 0 else [0.9 * a + 0.1 * v for a, v in zip(acc, x[t].tolist())]
+        means.append(sum(acc) / 3)
+    assert list(line.get_xdata()) == list(range(5, 17)) and line.get_label() == "m"
+    assert line.get_ydata().tolist() == pytest.approx(means, abs=1e-12)
+    assert len(ax.collections) == 1  # the 95% band

@@ -6,6 +6,8 @@ import json
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
@@ -35,12 +37,38 @@ def test_quick_reproduction_writes_figures_csv_and_claims(tmp_path):
     assert doc["setup"]["T_f"] == 20
 
 
-def test_ema_matches_loop():
+def test_ema_and_band_are_the_run_layers_and_match_loops():
+    """The script's curves are runs.stats' EMA and 95% band, checked against plain loops."""
+    import math
+
     import torch
 
-    x = torch.randn(50, 3)
+    from netpg_torchrl.runs import stats
+
+    assert reproduce_paper.ema is stats.ema and reproduce_paper.band is stats.ci_band
+    x = torch.randn(50, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     out = reproduce_paper.ema(x, 0.05)
     m = x[0].clone()
     for t in range(50):
         m = m if t == 0 else 0.95 * m + 0.05 * x[t]
-        torch.testing.assert_close(out[t], m)
+        assert torch.equal(out[t], m), t  # the same float64 operations: bit for bit
+    mean, lo, hi = reproduce_paper.band(x)
+    for t in range(50):
+        v = x[t].tolist()
+        mu = sum(v) / 3
+        half = 1.96 * math.sqrt(sum((a - mu) ** 2 for a in v) / 2) / math.sqrt(3)
+        assert mean[t].item() == pytest.approx(mu, abs=1e-12)
+        assert hi[t].item() - lo[t].item() == pytest.approx(2 * half, abs=1e-12)
+
+
+def test_engine_metrics_are_float64():
+    """Why metrics.csv kept its bytes when the script's float-preserving helpers became
+    runs.stats' float64 ones: the engine hands them float64 already."""
+    import torch
+
+    from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
+
+    engine = FusedNewsvendorNetPG([FusedRunSpec("ind", coupled=False)], n_replications=2)
+    metrics = engine.run(2)
+    for key in reproduce_paper.METRIC_NAMES:
+        assert metrics[key].dtype == torch.float64, key

@@ -36,14 +36,16 @@ from typing import Any, Literal
 
 import yaml
 
+from netpg_torchrl.collectors.horizons import check_gamma
 from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
-from netpg_torchrl.envs.newsvendor import validate_newsvendor_params
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
 from netpg_torchrl.graphs import GRAPH_NAMES, WEIGHT_NAMES, graph_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit
 from netpg_torchrl.objectives.schedules import check_beta
 
 __all__ = [
     "BACKENDS",
+    "GAME_FIELDS",
     "LOGGERS",
     "ExperimentConfig",
     "NetPGConfig",
@@ -54,7 +56,8 @@ __all__ = [
 ]
 
 #: Training engines :func:`~netpg_torchrl.runs.experiment.run_experiment` can build.
-#: Adding one: append its name here and its builder to ``run.BUILDERS``.
+#: Adding one: append its name here, and its builder and backend class to
+#: ``BUILDERS`` and ``BACKEND_TYPES`` in :mod:`netpg_torchrl.runs.backends`.
 BACKENDS: tuple[str, ...] = ("torchrl", "fused")
 #: Logger names accepted by :attr:`RunConfig.logger`.
 LOGGERS: tuple[str, ...] = ("wandb", "csv", "tensorboard", "none")
@@ -63,6 +66,8 @@ LOGGERS: tuple[str, ...] = ("wandb", "csv", "tensorboard", "none")
 TOPOLOGIES: tuple[str, ...] = tuple(n for n in GRAPH_NAMES if n != "erdos_renyi")
 
 _POLICIES = ("coupled", "independent")
+#: The fields of :class:`NetPGConfig` that are the game's (:class:`NewsvendorParams`).
+GAME_FIELDS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(NewsvendorParams))
 _BELIEF_INITS = ("exact", "noisy", "independent", "zeros")
 
 Backend = Literal["torchrl", "fused"]
@@ -151,9 +156,7 @@ class NetPGConfig:
         _check_choice("topology", self.topology, TOPOLOGIES)
         self.period = _check_int("period", self.period, 1)
         _check_choice("weights", self.weights, WEIGHT_NAMES)
-        self.gamma = _check_real("gamma", self.gamma)
-        if not 0.0 < self.gamma < 1.0:
-            raise ValueError(f"gamma={self.gamma} must lie in the open interval (0, 1).")
+        self.gamma = check_gamma(_check_real("gamma", self.gamma))
         self.alpha0 = _check_real("alpha0", self.alpha0)
         if self.alpha0 <= 0:
             raise ValueError(f"alpha0={self.alpha0} must be > 0 (the initial step size).")
@@ -163,16 +166,10 @@ class NetPGConfig:
             raise ValueError(f"init_std={self.init_std} must be >= 0.")
         _check_choice("belief_init", self.belief_init, _BELIEF_INITS)
         self.seed = _check_int("seed", self.seed, 0)
-        for name in ("demand", "opportunity_cost", "inventory_cost", "initial_inventory"):
-            setattr(self, name, _check_real(name, getattr(self, name)))
-        validate_newsvendor_params(
-            n_agents=self.n_agents,
-            demand=self.demand,
-            opportunity_cost=self.opportunity_cost,
-            inventory_cost=self.inventory_cost,
-            initial_inventory=self.initial_inventory,
-            max_steps=None,
-        )
+        game = self.game  # NewsvendorParams validates the game, naming the bad field
+        for name in GAME_FIELDS:  # the costs and levels as floats, as the config dict holds them
+            if name != "n_agents":
+                setattr(self, name, float(getattr(game, name)))
         self.unbiased_scale = _check_bool("unbiased_scale", self.unbiased_scale)
         if self.policy == "coupled":
             # Build the graph once so a topology that breaks Assumption 1 fails here,
@@ -184,6 +181,11 @@ class NetPGConfig:
                     f"topology={self.topology!r} with n_agents={self.n_agents}, "
                     f"period={self.period}: {err}"
                 ) from err
+
+    @property
+    def game(self) -> NewsvendorParams:
+        """The newsvendor game of this configuration (``n_agents``, ``demand``, the costs, ``initial_inventory``)."""
+        return NewsvendorParams(**{name: getattr(self, name) for name in GAME_FIELDS})
 
 
 @dataclass

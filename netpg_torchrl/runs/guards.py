@@ -95,12 +95,20 @@ def trainer_tensors(trainer, metrics: TensorDictBase) -> dict[str, torch.Tensor 
 
 
 class FiniteGuard:
-    """Trainer hook: raise :class:`NonFiniteError` when an iteration produced NaN/inf."""
+    """Raise :class:`NonFiniteError` when an iteration produced NaN/inf.
 
-    def __call__(self, trainer, metrics: TensorDictBase) -> None:
+    A :class:`~netpg_torchrl.trainers.NetPGTrainer` hook (``trainer.guard``), and
+    what :func:`~netpg_torchrl.runs.experiment.run_experiment` calls on every
+    iteration of every backend (:mod:`netpg_torchrl.runs.backends`).
+    ``iteration`` names the iteration ``metrics`` belong to (default:
+    ``trainer.iteration``, right for a hook called at the end of a step; a backend
+    that returns several iterations at once passes each one's).
+    """
+
+    def __call__(self, trainer, metrics: TensorDictBase, *, iteration: int | None = None) -> None:
         check_finite(
             trainer_tensors(trainer, metrics),
-            iteration=trainer.iteration,
+            iteration=trainer.iteration if iteration is None else iteration,
             rep_ndim=len(metrics.batch_size),
         )
 

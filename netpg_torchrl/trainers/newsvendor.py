@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Literal
 
 import torch
 
 from netpg_torchrl.collectors.two_horizon import Estimator, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
 from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead
@@ -53,12 +55,23 @@ def make_newsvendor_netpg(
     """The TorchRL pipeline for one configuration, ``n_replications`` runs as a batch dim.
 
     ``policy="independent"`` drops the mellowmax coupling and the beliefs (the
-    paper's "Ind" baseline): same estimator, same env, no consensus.
+    paper's "Ind" baseline): same estimator, same env, no consensus. The game's
+    keywords (``n_agents``, ``demand``, ``opportunity_cost``, ``inventory_cost``,
+    ``initial_inventory``) form one :class:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams`,
+    which validates them before anything is built. The keywords are those of
+    :class:`~netpg_torchrl.runs.config.NetPGConfig` (a test keeps them in sync).
     """
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
     if n_replications < 1:
         raise ValueError(f"n_replications={n_replications} must be >= 1.")
+    game = NewsvendorParams(
+        n_agents=n_agents,
+        demand=demand,
+        opportunity_cost=opportunity_cost,
+        inventory_cost=inventory_cost,
+        initial_inventory=initial_inventory,
+    )
     g = seed_streams(seed, ("init", "beliefs", "actions", "horizons"))
     theta = paper_parameters(n_replications, n_agents, std=init_std, generator=g["init"])
     coupled = policy == "coupled"
@@ -68,13 +81,7 @@ def make_newsvendor_netpg(
     head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
     actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
     env = NewsvendorEnv(
-        n_agents=n_agents,
-        demand=demand,
-        opportunity_cost=opportunity_cost,
-        inventory_cost=inventory_cost,
-        initial_inventory=initial_inventory,
-        batch_size=[n_replications, lanes_for(estimator)],
-        seed=seed,
+        **dataclasses.asdict(game), batch_size=[n_replications, lanes_for(estimator)], seed=seed
     )
     collector = TwoHorizonCollector(
         env, actor, gamma=gamma, estimator=estimator, generator=g["horizons"]
