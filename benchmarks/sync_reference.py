@@ -5,16 +5,21 @@ This is the "straightforward implementation" of Algorithms ``alg_est_PG`` and
 over time steps and the phases run one after the other (burn-in to the largest T1,
 then the Q rollout to the largest T2, then the V rollout), the policy evaluated through
 the library's :class:`CoupledCategoricalHead` and the gradient taken with autograd.
-It computes the same estimator as the library (tests compare the fused engine with the
-TorchRL pipeline; this file is only timed).
+It computes the same estimator as the library, from the library's own pieces (the game
+of :class:`NewsvendorParams`, :func:`~netpg_torchrl.functional.returns.estimate_return`,
+:func:`~netpg_torchrl.functional.returns.gradient_scale`,
+:func:`~netpg_torchrl.functional.schedule.step_size`): only the loop structure is its
+own (tests compare the fused engine with the TorchRL pipeline; this file is only timed).
 """
 
 from __future__ import annotations
 
 import torch
 
-from netpg_torchrl.collectors.horizons import sample_geometric
-from netpg_torchrl.envs.newsvendor_math import newsvendor_step
+from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, newsvendor_step
+from netpg_torchrl.functional.returns import estimate_return, gradient_scale
+from netpg_torchrl.functional.schedule import step_size
 from netpg_torchrl.graphs import equal_neighbor_weights, graph_from_name
 from netpg_torchrl.modules import (
     CoupledCategoricalHead,
@@ -36,9 +41,12 @@ class SyncReference:
         n_agents: int = 5,
         gamma: float = 0.95,
         alpha0: float = 0.1,
+        beta: float = 0.5,
         seed: int = 0,
     ):
-        self.R, self.N, self.gamma, self.alpha0 = n_replications, n_agents, gamma, alpha0
+        self.game = NewsvendorParams(n_agents=n_agents)
+        self.R, self.N, self.gamma = n_replications, n_agents, check_gamma(gamma)
+        self.alpha0, self.beta = alpha0, beta
         self.g = torch.Generator().manual_seed(seed)
         theta = paper_parameters(self.R, self.N, generator=self.g)
         self.head = CoupledCategoricalHead(
@@ -55,9 +63,7 @@ class SyncReference:
             return sample_categorical(self.head.acting_logits(inv.unsqueeze(-1)), self.g)
 
     def _step(self, inv, phase, a):
-        r, inv, phase = newsvendor_step(
-            inv, phase, a, demand=1.0, opportunity_cost=0.3, inventory_cost=0.1
-        )
+        r, inv, phase = newsvendor_step(inv, phase, a, **self.game.step_kwargs())
         self.lane_steps += inv.shape[0]
         return r, inv, phase
 
@@ -74,7 +80,8 @@ class SyncReference:
     def iteration(self) -> None:
         R, N = self.R, self.N
         t1 = sample_geometric(self.gamma, (R,), generator=self.g)
-        inv, phase = torch.ones(R, N), torch.zeros(R, dtype=torch.long)
+        inv = torch.full((R, N), float(self.game.initial_inventory))
+        phase = torch.zeros(R, dtype=torch.long)
         s_inv, s_phase = inv.clone(), phase.clone()
         for t in range(int(t1.max()) + 1):
             a = self._act(inv)
@@ -86,7 +93,9 @@ class SyncReference:
                 _, inv, phase = self._step(inv, phase, a)
         q = self._rollout_value(s_inv, s_phase, a_t1)
         v = self._rollout_value(s_inv, s_phase)
-        r_hat = (q - v) / (1 - self.gamma)
+        r_hat = gradient_scale(self.gamma) * estimate_return(
+            "advantage", q_value=q, value=v, gamma=self.gamma
+        )
         self.head.copies.zero_grad() if hasattr(self.head.copies, "zero_grad") else None
         for p in self.head.parameters():
             p.grad = None
@@ -94,7 +103,7 @@ class SyncReference:
         (-(r_hat.unsqueeze(-1) * score).sum()).backward()
         self.t += 1
         with torch.no_grad():
-            lr = self.alpha0 / self.t**0.5
+            lr = step_size(self.alpha0, self.t, self.beta)
             for p in self.head.parameters():
                 p -= lr * p.grad
             w = equal_neighbor_weights(self.graph.adjacency(self.t - 1)).unsqueeze(0)

@@ -41,14 +41,15 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 
 def _fused(R, N, iters, estimator="advantage", compile=False):
-    from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
+    from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
+    from netpg_torchrl.fused import FusedNewsvendorNetPG, FusedRunSpec
     from netpg_torchrl.graphs import graph_from_name
 
     e = FusedNewsvendorNetPG(
         [FusedRunSpec("x", coupled=True, alpha0=0.1, graph=graph_from_name("tv_star", N))],
         n_replications=R,
+        params=NewsvendorParams(n_agents=N),
         estimator=estimator,
-        n_agents=N,
         seed=0,
         compile=compile,
     )

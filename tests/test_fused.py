@@ -9,6 +9,9 @@ import torch
 from scipy.stats import norm
 from tensordict import TensorDict
 
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
+from netpg_torchrl.functional.metrics import METRICS
+from netpg_torchrl.functional.schedule import step_size
 from netpg_torchrl.functional.score import others_index, paper_score_bl
 from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec
 from netpg_torchrl.graphs import ErdosRenyiGraph, equal_neighbor_weights, graph_from_name
@@ -118,12 +121,14 @@ def test_run_metrics_layout_schedule_and_determinism():
     m1 = _engine(seed=3).run(6)
     m2 = _engine(seed=3).run(6)
     assert m1.batch_size == torch.Size([6, 2, 4])
+    assert tuple(m1.keys()) == tuple(METRICS)
     for k in ("reward", "return_estimate", "grad_norm", "belief_error", "alpha"):
         assert torch.equal(m1[k], m2[k]), k
         assert torch.isfinite(m1[k]).all()
     t = torch.arange(1, 7, dtype=torch.float64)
     torch.testing.assert_close(m1["alpha"][:, 0, 0], (0.5 / t**0.5).to(torch.float32).double())
     torch.testing.assert_close(m1["alpha"][:, 1, 0], (0.1 / t**0.75).to(torch.float32).double())
+    assert torch.equal(m1["alpha"][:, 1, 0], step_size(0.1, t, 0.75).float().double())
     assert (m1["belief_error"][:, 1] == 0).all()  # independent learners keep no beliefs
     assert (m1["belief_error"][:, 0] > 0).all()
     assert not torch.equal(m1["reward"], _engine(seed=4).run(6)["reward"])
@@ -136,14 +141,15 @@ def test_update_applies_step_then_consensus_like_slow_loop():
     before = e.parameters().clone()  # [B, N, N, K, 2]
     grad = e.gradients(idx).permute(3, 0, 1, 2)  # [B, N, K, 2]
     seen = {}
-    e._update(
-        idx, lambda it, idx, *vals: seen.update(zip(("r", "est", "g", "berr", "a", "n"), vals))
-    )
+    e._update(idx, lambda it, idx, metrics: seen.update(metrics))
+    assert tuple(seen) == tuple(METRICS)
     after = e.parameters()
     # the engine's belief error and gradient norm are the library's / the paper's
     lib = belief_error(TensorDict({"theta": after.clone()}, batch_size=after.shape[:3]))
-    torch.testing.assert_close(seen["berr"], torch.where(e.coupled, lib, 0.0))
-    torch.testing.assert_close(seen["g"], grad.square().sum((2, 3)).sqrt().mean(1))
+    torch.testing.assert_close(seen["belief_error"], torch.where(e.coupled, lib, 0.0))
+    torch.testing.assert_close(seen["grad_norm"], grad.square().sum((2, 3)).sqrt().mean(1))
+    torch.testing.assert_close(seen["return_estimate"], e._estimate(idx))
+    torch.testing.assert_close(seen["alpha"], e.alpha0.float())
     N = e.N
     w = equal_neighbor_weights(_tv_star().adjacency(0))
     for b in range(e.B):
@@ -303,3 +309,41 @@ def test_one_engine_mixes_estimators_per_run():
         FusedNewsvendorNetPG(
             [FusedRunSpec("x", graph=_tv_star(), estimator="sarsa")], n_replications=1
         )
+
+
+def _four_agents(**kw):
+    return FusedNewsvendorNetPG(
+        [FusedRunSpec("c", graph=graph_from_name("tv_star", 4)), FusedRunSpec("i", coupled=False)],
+        n_replications=3,
+        seed=2,
+        **kw,
+    )
+
+
+def test_game_from_params_or_keywords_is_the_same_engine():
+    game = NewsvendorParams(n_agents=4, demand=2.0, inventory_cost=0.3, initial_inventory=0.5)
+    by_params = _four_agents(params=game)
+    assert by_params.params == game and by_params.N == 4 and by_params.s_max == 2.0
+    by_keywords = _four_agents(n_agents=4, demand=2.0, inventory_cost=0.3, initial_inventory=0.5)
+    both = _four_agents(params=game, n_agents=4, demand=2)  # agreeing keywords are fine
+    m = by_params.run(4)
+    for other in (by_keywords.run(4), both.run(4)):
+        for k in METRICS:
+            assert torch.equal(m[k], other[k]), k
+    assert torch.equal(by_params.parameters(), by_keywords.parameters())
+    # and the game matters: the paper's game gives other rewards
+    paper = _four_agents(n_agents=4).run(4)
+    assert paper["reward"].sum() != m["reward"].sum()
+
+
+def test_game_errors_name_the_argument():
+    with pytest.raises(ValueError, match=r"demand=3.0 vs params.demand=1.0"):
+        _four_agents(params=NewsvendorParams(n_agents=4), demand=3.0)
+    with pytest.raises(ValueError, match=r"n_agents=5 vs params.n_agents=4.*not both"):
+        _four_agents(params=NewsvendorParams(n_agents=4), n_agents=5)
+    with pytest.raises(TypeError, match="params must be a NewsvendorParams"):
+        _four_agents(params={"n_agents": 4})
+    with pytest.raises(ValueError, match="demand"):
+        _four_agents(n_agents=4, demand=-1.0)
+    with pytest.raises(ValueError, match="n_agents"):
+        FusedNewsvendorNetPG([FusedRunSpec("i", coupled=False)], n_replications=1, n_agents=1)

@@ -21,7 +21,14 @@ queue for a fixed pool of ``slots`` and every global step advances all slots at 
   main jobs), so runs stay close together and the pool does not run dry at the end.
 
 Bookkeeping (harvesting finished jobs, queuing value jobs once a main job passes
-``s_T1``, updates, refilling slots) happens every ``update_every`` global steps.
+``s_T1``, updates, refilling slots) happens every ``update_every`` global steps; the
+queue itself is :class:`~netpg_torchrl.fused.queue.JobQueue`, the state is the named
+tuples of :mod:`netpg_torchrl.fused.state`.
+
+**Shared math.** The return estimate, the step size, the gradient scale, the
+diagnostics and the metric names are those of :mod:`netpg_torchrl.functional`; the
+game is :class:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams` and
+:func:`~netpg_torchrl.envs.newsvendor_math.newsvendor_step`.
 
 **Per step**: batch-last layout (``[..., slots]``), pre-shifted sampling tables per
 run (:func:`~netpg_torchrl.fused.kernels.sampling_tables`; refreshed only
@@ -41,9 +48,11 @@ import torch
 from tensordict import TensorDict
 
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
-from netpg_torchrl.collectors.two_horizon import lanes_for
-from netpg_torchrl.envs.newsvendor import validate_newsvendor_params
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
+from netpg_torchrl.functional.metrics import METRICS
 from netpg_torchrl.functional.policy import others_index
+from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
+from netpg_torchrl.functional.schedule import check_beta, step_size
 from netpg_torchrl.functional.score import paper_score_bl
 from netpg_torchrl.fused.kernels import (
     FAST_SPAN,
@@ -52,15 +61,48 @@ from netpg_torchrl.fused.kernels import (
     slot_step,
     update_math,
 )
+from netpg_torchrl.fused.queue import JobQueue
+from netpg_torchrl.fused.state import RunState, SamplingTables, SlotState
 from netpg_torchrl.graphs import CommunicationGraph
 from netpg_torchrl.graphs.weights import weights_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
-from netpg_torchrl.objectives.schedules import check_beta
 
 __all__ = ["FusedRunSpec", "FusedNewsvendorNetPG"]
 
-_ESTIMATOR_CODE = {"q": 0, "advantage": 1, "td": 2}
-_METRIC_NAMES = ("reward", "return_estimate", "grad_norm", "belief_error", "alpha", "env_steps")
+#: Jobs per iteration of each estimator: the main job, then ``hat V(s_T1)`` for the
+#: advantage and TD estimators, then ``hat V(s_{T1+1})`` for TD.
+_N_JOBS = {"q": 1, "advantage": 2, "td": 3}
+#: A run's estimator as an index into :data:`~netpg_torchrl.functional.returns.ESTIMATORS`.
+_ESTIMATOR_CODE = {name: code for code, name in enumerate(ESTIMATORS)}
+assert set(_N_JOBS) == set(ESTIMATORS), "every estimator of functional.returns needs its jobs"
+
+
+def _check_estimator(estimator) -> str:
+    if estimator not in _N_JOBS:
+        raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
+    return estimator
+
+
+def _game(params: NewsvendorParams | None, keywords: dict) -> NewsvendorParams:
+    """``params``, or the game of the loose keywords; both only where they agree."""
+    given = {k: v for k, v in keywords.items() if v is not None}
+    if params is None:
+        return NewsvendorParams(**given)
+    if not isinstance(params, NewsvendorParams):
+        raise TypeError(
+            f"params must be a NewsvendorParams, got {type(params).__name__}; "
+            "build it with NewsvendorParams(n_agents=..., demand=...)."
+        )
+    clash = {k: v for k, v in given.items() if v != getattr(params, k)}
+    if clash:
+        detail = ", ".join(
+            f"{k}={v!r} vs params.{k}={getattr(params, k)!r}" for k, v in clash.items()
+        )
+        raise ValueError(
+            f"params and the game keywords disagree ({detail}); give the game once: "
+            "params=NewsvendorParams(...) or the keywords, not both."
+        )
+    return params
 
 
 @dataclass
@@ -93,12 +135,17 @@ class FusedNewsvendorNetPG:
     Args:
         specs: the configurations.
         n_replications: replications per configuration.
+        params: the game (:class:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams`);
+            default the paper's.
         estimator: ``"q"``, ``"advantage"`` or ``"td"``: the default of specs that name none.
         gamma: discount factor.
-        n_agents, demand, opportunity_cost, inventory_cost, initial_inventory: the game.
+        n_agents, demand, opportunity_cost, inventory_cost, initial_inventory: the game
+            as loose keywords (kept for backward compatibility; prefer ``params``). With
+            ``params`` they must agree with it.
         init_std: ``theta ~ N(0, init_std^2)`` (Section V).
         belief_init: initial beliefs of coupled runs (see ``make_belief_copies``).
-        unbiased_scale: multiply by ``1/(1-gamma)`` (see :class:`NetPGLoss`).
+        unbiased_scale: multiply by ``1/(1-gamma)``
+            (:func:`~netpg_torchrl.functional.returns.gradient_scale`).
         slots: size of the rollout pool; default one per run. Fewer slots than jobs
             waiting only queues them (no wasted work); more than the runs can keep busy
             steps idle slots.
@@ -106,6 +153,7 @@ class FusedNewsvendorNetPG:
         compile: wrap the per-step kernel in ``torch.compile`` (needs a C++ compiler;
             the first steps then take a few seconds to compile).
         seed: seeds the engine's generator.
+        dtype: float dtype of the state and parameters.
     """
 
     def __init__(
@@ -113,13 +161,14 @@ class FusedNewsvendorNetPG:
         specs: list[FusedRunSpec],
         *,
         n_replications: int,
+        params: NewsvendorParams | None = None,
         estimator: str = "advantage",
         gamma: float = 0.95,
-        n_agents: int = 5,
-        demand: float = 1.0,
-        opportunity_cost: float = 0.3,
-        inventory_cost: float = 0.1,
-        initial_inventory: float = 1.0,
+        n_agents: int | None = None,
+        demand: float | None = None,
+        opportunity_cost: float | None = None,
+        inventory_cost: float | None = None,
+        initial_inventory: float | None = None,
         init_std: float = 0.3,
         belief_init: BeliefInit = "independent",
         unbiased_scale: bool = True,
@@ -129,14 +178,14 @@ class FusedNewsvendorNetPG:
         seed: int = 0,
         dtype: torch.dtype = torch.float32,
     ):
-        validate_newsvendor_params(
+        game = dict(
             n_agents=n_agents,
             demand=demand,
             opportunity_cost=opportunity_cost,
             inventory_cost=inventory_cost,
             initial_inventory=initial_inventory,
-            max_steps=None,
         )
+        self.params = _game(params, game)
         if not specs:
             raise ValueError("specs must hold at least one FusedRunSpec.")
         if n_replications < 1:
@@ -145,17 +194,15 @@ class FusedNewsvendorNetPG:
             raise ValueError(f"update_every={update_every} must be >= 1.")
         if slots is not None and slots < 1:
             raise ValueError(f"slots={slots} must be >= 1 (or None: one per run).")
-        lanes_for(estimator)  # validates the default estimator
         self.specs = list(specs)
         self.R = int(n_replications)
-        self.estimator = estimator
+        self.estimator = _check_estimator(estimator)
         self.gamma = check_gamma(gamma)
-        self.N = n_agents
-        self.K = n_agents
-        self.D, self.c_o, self.c_s = float(demand), float(opportunity_cost), float(inventory_cost)
-        self.s0 = float(initial_inventory)
-        self.s_max = max(self.D, self.s0)  # inventories stay in [0, max(D, s_0)]
-        self.scale = 1.0 / (1.0 - self.gamma) if unbiased_scale else 1.0
+        self.N = self.K = self.params.n_agents
+        self.s0 = float(self.params.initial_inventory)
+        self.s_max = self.params.max_inventory  # inventories stay in [0, max(D, s_0)]
+        self._step_kwargs = self.params.step_kwargs()
+        self.scale = gradient_scale(self.gamma, unbiased_scale)
         self.update_every = int(update_every)
         self.dtype = dtype
         self.g = torch.Generator().manual_seed(int(seed))
@@ -173,15 +220,15 @@ class FusedNewsvendorNetPG:
                 raise ValueError(f"spec {s.name!r}: graph has {s.graph.n_agents} agents, not {N}.")
             if s.estimator is not None:
                 try:
-                    lanes_for(s.estimator)
+                    _check_estimator(s.estimator)
                 except ValueError as err:
                     raise ValueError(f"spec {s.name!r}: {err}") from None
         rep = lambda v, dt: torch.tensor(v, dtype=dt).repeat_interleave(R)  # noqa: E731
+        names = [s.estimator or estimator for s in self.specs]
         self.coupled = rep([s.coupled for s in self.specs], torch.bool)
         self.alpha0 = rep([s.alpha0 for s in self.specs], torch.float64)
         self.beta = rep([s.beta for s in self.specs], torch.float64)
-        self.est = rep([_ESTIMATOR_CODE[s.estimator or estimator] for s in self.specs], torch.int64)
-        self.n_jobs = self.est + 1  # q: main only; advantage: + V(s_T1); td: + V(s_T1+1)
+        self.est = rep([_ESTIMATOR_CODE[n] for n in names], torch.int64)
         self.period, self.w_table = self._weight_tables()
 
         # ---- parameters (standard layout first, then batch-last [N, N, K, 2, B])
@@ -193,50 +240,74 @@ class FusedNewsvendorNetPG:
         self.theta = th.permute(1, 2, 3, 4, 0).contiguous()
         self._oj = others_index(N)
         self._any_coupled = bool(self.coupled.any())
-        self._tables = list(sampling_tables(self.theta, self.coupled, self.s_max))
+        self.run_tables: SamplingTables = sampling_tables(self.theta, self.coupled, self.s_max)
         # gamma^(k/2) for k = 0, 1, ...: long enough that the last entries are 0 in float32
         n_disc = math.ceil(2 * 110.0 / -math.log(self.gamma)) + 1
         k = torch.arange(n_disc, dtype=torch.float64)
         self._disc = torch.exp(k * (0.5 * math.log(self.gamma))).to(dtype)
 
-        # ---- run state: need = jobs still out in the current iteration (-1: idle)
-        self.it = torch.zeros(B, dtype=torch.int64)
-        self.need = torch.full((B,), -1, dtype=torch.int64)
-        self.pending = torch.zeros(3, B, dtype=torch.bool)  # [job kind, run] waiting for a slot
-        self.res = torch.zeros(3, B, dtype=dtype)  # sums of the main, V(s_T1), V(s_T1+1) jobs
-        self.sT1 = torch.zeros(N, B, dtype=dtype)
-        self.aT1 = torch.zeros(N, B, dtype=torch.int64)
-        self.rT1 = torch.zeros(B, dtype=dtype)
-        self.v_inv = torch.zeros(N, 2, B, dtype=dtype)  # start states of the value jobs
-        self.v_phase = torch.zeros(2, B, dtype=torch.int64)
-        self.run_steps = torch.zeros(B, dtype=torch.int64)  # env steps of the current iteration
-
-        # ---- slot state
+        # ---- runs, the queue and the slots
         P = self.P = int(slots) if slots is not None else B
-        self.s_inv = torch.zeros(N, P, dtype=dtype)
-        self.s_phase = torch.zeros(P, dtype=torch.int64)
-        self.s_k = torch.zeros(P, dtype=torch.int64)
-        self.s_H = torch.zeros(P, dtype=torch.int64)
-        self.s_len = torch.zeros(P, dtype=torch.int64)
-        self.s_acc = torch.zeros(P, dtype=dtype)
-        self.s_active = torch.zeros(P, dtype=torch.bool)
-        self.s_main = torch.zeros(P, dtype=torch.bool)
-        self.s_spawned = torch.ones(P, dtype=torch.bool)
-        self.s_run = torch.full((P,), -1, dtype=torch.int64)
-        self.s_kind = torch.zeros(P, dtype=torch.int64)
-        self.s_sT1 = torch.zeros(N, P, dtype=dtype)
-        self.s_pT1 = torch.zeros(P, dtype=torch.int64)
-        self.s_aT1 = torch.zeros(N, P, dtype=torch.int64)
-        self.s_rT1 = torch.zeros(P, dtype=dtype)
-        self.s_next = torch.zeros(N, P, dtype=dtype)  # s_{T1+1}
-        self.s_span = torch.zeros(P, dtype=dtype)  # slope span of the slot's run (0: free)
-        self.s_tables = [torch.zeros(*t.shape[:-1], P, dtype=dtype) for t in self._tables[:4]]
+        self.runs = RunState.zeros(N, B, dtype)
+        self.it = torch.zeros(B, dtype=torch.int64)  # finished iterations
+        self.queue = JobQueue(rep([_N_JOBS[n] for n in names], torch.int64), P)
+        self.slots = SlotState.zeros(N, P, dtype)
+        self.slot_len = torch.zeros(P, dtype=torch.int64)  # env steps of the slot's job
+        self.slot_tables = SamplingTables.zeros_like(self.run_tables, P)  # span 0: free
         self._fast = True
         self._step_fn = torch.compile(slot_step, dynamic=False) if compile else slot_step
         self._update_fn = torch.compile(update_math, dynamic=True) if compile else update_math
         self.global_steps = 0
         self.slot_steps = 0  # slot-steps computed (global steps x slots)
         self.lane_steps = 0  # env steps that jobs used (what the algorithm needs)
+
+    # ------------------------------------------------------------------ the game
+    @property
+    def D(self) -> float:
+        return self._step_kwargs["demand"]
+
+    @property
+    def c_o(self) -> float:
+        return self._step_kwargs["opportunity_cost"]
+
+    @property
+    def c_s(self) -> float:
+        return self._step_kwargs["inventory_cost"]
+
+    # ------------------------------------------------------------------ per-run views
+    # (names of the 0.1 engine, which kept these as loose tensors)
+    @property
+    def n_jobs(self) -> torch.Tensor:
+        """``[B]``: jobs per iteration of each run (1: q, 2: advantage, 3: td)."""
+        return self.queue.n_jobs
+
+    @property
+    def need(self) -> torch.Tensor:
+        return self.queue.need
+
+    @property
+    def pending(self) -> torch.Tensor:
+        return self.queue.pending
+
+    @property
+    def res(self) -> torch.Tensor:
+        return self.runs.res
+
+    @property
+    def sT1(self) -> torch.Tensor:
+        return self.runs.s_t1
+
+    @property
+    def aT1(self) -> torch.Tensor:
+        return self.runs.a_t1
+
+    @property
+    def rT1(self) -> torch.Tensor:
+        return self.runs.r_t1
+
+    @property
+    def run_steps(self) -> torch.Tensor:
+        return self.runs.steps
 
     # ------------------------------------------------------------------ set-up
     def _weight_tables(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -267,12 +338,11 @@ class FusedNewsvendorNetPG:
     # ------------------------------------------------------------------ jobs and slots
     def _begin(self, idx: torch.Tensor) -> None:
         """Queue a fresh iteration (its main job) for the runs ``idx``."""
-        self.pending[0, idx] = True
-        self.need[idx] = self.n_jobs[idx]
-        self.run_steps[idx] = 0
+        self.queue.begin(idx)
+        self.runs.steps[idx] = 0
 
-    def _assign(self, sl: torch.Tensor, kinds: torch.Tensor, runs: torch.Tensor) -> None:
-        """Start jobs ``(kinds, runs)`` in the free slots ``sl`` (Algorithm ``alg_est_PG``):
+    def _start(self, sl: torch.Tensor, kinds: torch.Tensor, runs: torch.Tensor) -> None:
+        """Start jobs ``(kinds, runs)`` in the slots ``sl`` (Algorithm ``alg_est_PG``):
         a main job from ``s_0`` with ``T1 ~ Geom(1-gamma)``; a value job from its saved
         start state; each with a fresh ``T2 ~ Geom(1-gamma^1/2)``."""
         m = sl.numel()
@@ -280,115 +350,74 @@ class FusedNewsvendorNetPG:
         T1 = sample_geometric(self.gamma, (m,), generator=self.g)
         H = sample_geometric(self.gamma**0.5, (m,), generator=self.g)
         vi = (kinds - 1).clamp_min(0)
-        self.s_inv[:, sl] = torch.where(main, self.s0, self.v_inv[:, vi, runs])
-        self.s_phase[sl] = torch.where(main, 0, self.v_phase[vi, runs])
-        self.s_k[sl] = torch.where(main, -T1, 0)
-        self.s_H[sl] = H
-        self.s_len[sl] = H + 1 + torch.where(main, T1, 0)
-        self.s_acc[sl] = 0.0
-        self.s_active[sl] = True
-        self.s_main[sl] = main
-        self.s_spawned[sl] = ~main
-        self.s_run[sl] = runs
-        self.s_kind[sl] = kinds
-        for dst, src in zip(self.s_tables, self._tables):
+        st, rs = self.slots, self.runs
+        st.inv[:, sl] = torch.where(main, self.s0, rs.v_inv[:, vi, runs])
+        st.phase[sl] = torch.where(main, 0, rs.v_phase[vi, runs])
+        st.k[sl] = torch.where(main, -T1, 0)
+        st.horizon[sl] = H
+        st.acc[sl] = 0.0
+        st.active[sl] = True
+        st.is_main[sl] = main
+        self.slot_len[sl] = H + 1 + torch.where(main, T1, 0)
+        for dst, src in zip(self.slot_tables, self.run_tables):
             dst[..., sl] = src[..., runs]
-        self.s_span[sl] = self._tables[4][runs]
 
     def _service(self, record, *, updates: bool) -> None:
         """Bookkeeping between steps: queue value jobs of main jobs past ``s_T1``, harvest
         finished jobs, update runs whose jobs are all in (when ``updates``), refill slots."""
-        occupied = self.s_run >= 0
+        st, rs, q = self.slots, self.runs, self.queue
         # value jobs start from s_T1 and s_T1+1, which the main job recorded at k = 0
-        spawn = occupied & self.s_main & (self.s_k > 0) & ~self.s_spawned
-        if bool(spawn.any()):
-            idx = spawn.nonzero().squeeze(1)
-            runs = self.s_run[idx]
-            s, p = self.s_sT1[:, idx], self.s_pT1[idx]
-            self.sT1[:, runs], self.aT1[:, runs] = s, self.s_aT1[:, idx]
-            self.rT1[runs] = self.s_rT1[idx]
-            self.v_inv[:, 0, runs], self.v_phase[0, runs] = s, p
-            self.v_inv[:, 1, runs] = self.s_next[:, idx]
-            self.v_phase[1, runs] = torch.remainder(p + 1, self.N)
-            est = self.est[runs]
-            self.pending[1, runs] = est >= 1
-            self.pending[2, runs] = est == 2
-            self.s_spawned[idx] = True
-        done = occupied & ~self.s_active
-        if bool(done.any()):
-            idx = done.nonzero().squeeze(1)
-            runs = self.s_run[idx]
-            self.res[self.s_kind[idx], runs] = self.s_acc[idx]
-            self.need.index_add_(0, runs, torch.full_like(runs, -1))
-            self.run_steps.index_add_(0, runs, self.s_len[idx])
-            self.lane_steps += int(self.s_len[idx].sum())
-            self.s_run[idx] = -1
-            self.s_span[idx] = 0.0
+        idx = q.branch(st.k > 0)
+        if idx.numel():
+            runs = q.slot_run[idx]
+            s, p = st.s_t1[:, idx], st.p_t1[idx]
+            rs.s_t1[:, runs], rs.a_t1[:, runs] = s, st.a_t1[:, idx]
+            rs.r_t1[runs] = st.r_t1[idx]
+            rs.v_inv[:, 0, runs], rs.v_phase[0, runs] = s, p
+            rs.v_inv[:, 1, runs] = st.s_next[:, idx]
+            rs.v_phase[1, runs] = torch.remainder(p + 1, self.N)
+        idx, kinds, runs = q.finished(~st.active)
+        if idx.numel():
+            rs.res[kinds, runs] = st.acc[idx]
+            rs.steps.index_add_(0, runs, self.slot_len[idx])
+            self.lane_steps += int(self.slot_len[idx].sum())
+            self.slot_tables.span[idx] = 0.0
         if updates:
-            ready = (self.need == 0).nonzero().squeeze(1)
+            ready = q.ready()
             if ready.numel():
                 self._update(ready, record)
                 more = ready[self.it[ready] < self._target[ready]]
-                self.need[ready] = -1
+                q.close(ready)
                 self._begin(more)
-        free = (self.s_run < 0).nonzero().squeeze(1)
-        if free.numel() and bool(self.pending.any()):
-            kinds, runs = self.pending.nonzero(as_tuple=True)
-            # fewest finished iterations first; within one, value jobs before main jobs
-            order = (self.it[runs] * 4 + (2 - kinds)).argsort(stable=True)[: free.numel()]
-            kinds, runs = kinds[order], runs[order]
-            self.pending[kinds, runs] = False
-            self._assign(free[: order.numel()], kinds, runs)
-        self._fast = bool(self.s_span.amax() <= FAST_SPAN)
+        sl, kinds, runs = q.assign(self.it)
+        if sl.numel():
+            self._start(sl, kinds, runs)
+        self._fast = bool(self.slot_tables.span.amax() <= FAST_SPAN)
+
+    def _acting_tables(self) -> SamplingTables:
+        """The slots' tables; without coupled runs the others' (all zero) are left out."""
+        if self._any_coupled:
+            return self.slot_tables
+        return self.slot_tables._replace(a_oth=None, b_oth=None)
 
     def _act(self, u: torch.Tensor) -> torch.Tensor:
         """Every slot's joint action ``[N, P]`` from uniforms ``u [N, P]`` (no state change)."""
-        a_own, b_own, a_oth, b_oth = self.s_tables
-        if not self._any_coupled:
-            a_oth = b_oth = None
-        return sample_actions(self.s_inv, u, a_own, b_own, a_oth, b_oth, self._oj, fast=self._fast)
+        t = self._acting_tables()
+        return sample_actions(
+            self.slots.inv, u, t.a_own, t.b_own, t.a_oth, t.b_oth, self._oj, fast=self._fast
+        )
 
     def step(self) -> None:
         """One global step of every slot."""
         u = torch.rand(self.N, self.P, generator=self.g, dtype=self.dtype)
-        a_own, b_own, a_oth, b_oth = self.s_tables
-        if not self._any_coupled:
-            a_oth = b_oth = None
-        (
-            self.s_inv,
-            self.s_phase,
-            self.s_k,
-            self.s_acc,
-            self.s_active,
-            self.s_sT1,
-            self.s_pT1,
-            self.s_aT1,
-            self.s_rT1,
-            self.s_next,
-        ) = self._step_fn(
-            self.s_inv,
-            self.s_phase,
-            self.s_k,
-            self.s_H,
-            self.s_acc,
-            self.s_active,
-            self.s_main,
-            self.s_sT1,
-            self.s_pT1,
-            self.s_aT1,
-            self.s_rT1,
-            self.s_next,
+        self.slots = self._step_fn(
+            self.slots,
+            self._acting_tables(),
             u,
-            a_own,
-            b_own,
-            a_oth,
-            b_oth,
             self._oj,
             self._disc,
             fast=self._fast,
-            demand=self.D,
-            opportunity_cost=self.c_o,
-            inventory_cost=self.c_s,
+            **self._step_kwargs,
         )
         self.global_steps += 1
         self.slot_steps += self.P
@@ -403,23 +432,35 @@ class FusedNewsvendorNetPG:
     def play_episodes(self) -> None:
         """Plays one episode (all jobs) for every idle run, without updating anything."""
         self._target = self.it.clone()
-        self._begin((self.need < 0).nonzero().squeeze(1))
-        self._drive(None, updates=False, until=lambda: bool((self.need == 0).all()))
+        self._begin((self.queue.need < 0).nonzero().squeeze(1))
+        self._drive(None, updates=False, until=lambda: bool((self.queue.need == 0).all()))
 
     # ------------------------------------------------------------------ estimates
     def _estimate(self, idx: torch.Tensor) -> torch.Tensor:
-        """``hat R`` of Algorithm ``alg_est_PG`` for each run's estimator."""
-        q, v1, v2 = self.res[0, idx], self.res[1, idx], self.res[2, idx]
+        """``hat R`` of Algorithm ``alg_est_PG`` for each run's estimator: every estimator's
+        :func:`~netpg_torchrl.functional.returns.estimate_return`, selected per run."""
+        rs = self.runs
+        q, v1, v2 = rs.res[0, idx], rs.res[1, idx], rs.res[2, idx]
+        candidates = [
+            estimate_return(
+                name, q_value=q, value=v1, reward_t1=rs.r_t1[idx], next_value=v2, gamma=self.gamma
+            )
+            for name in ESTIMATORS
+        ]
         est = self.est[idx]
-        td = self.rT1[idx] + self.gamma * v2 - v1
-        return torch.where(est == 0, q, torch.where(est == 1, q - v1, td))
+        out = candidates[-1]
+        for code in range(len(ESTIMATORS) - 2, -1, -1):
+            out = torch.where(est == code, candidates[code], out)
+        return out
 
     def gradients(self, idx: torch.Tensor) -> torch.Tensor:
         """``hat(nabla)_i u_i`` (eq. ``eq_def_sg``, times ``1/(1-gamma)`` when
         ``unbiased_scale``) of the runs ``idx`` whose jobs are all in: ``[N, K, 2, F]``."""
         theta = self.theta[..., idx]
         r_hat = self._estimate(idx)
-        score = paper_score_bl(theta, self.sT1[:, idx], self.aT1[:, idx], self.coupled[idx])
+        score = paper_score_bl(
+            theta, self.runs.s_t1[:, idx], self.runs.a_t1[:, idx], self.coupled[idx]
+        )
         return (self.scale * r_hat).to(self.dtype) * score
 
     def collect_gradients(self) -> torch.Tensor:
@@ -427,20 +468,22 @@ class FusedNewsvendorNetPG:
         without updating anything (for tests and diagnostics)."""
         self.play_episodes()
         grads = self.gradients(torch.arange(self.B)).permute(3, 0, 1, 2)
-        self.need.fill_(-1)
+        self.queue.close(torch.arange(self.B))
         return grads
 
     def _update(self, idx: torch.Tensor, record) -> None:
         """Gradient step (eq. ``eq_pg``) and consensus (eq. ``eq_local_update``) for runs
-        ``idx`` (:func:`~netpg_torchrl.fused.kernels.update_math`)."""
+        ``idx`` (:func:`~netpg_torchrl.fused.kernels.update_math`); ``record(it, idx,
+        metrics)`` gets the :data:`~netpg_torchrl.functional.metrics.METRICS` of the runs."""
         it = self.it[idx]
-        alpha = (self.alpha0[idx] / (it + 1).to(torch.float64) ** self.beta[idx]).to(self.dtype)
+        t = (it + 1).to(torch.float64)
+        alpha = step_size(self.alpha0[idx], t, self.beta[idx]).to(self.dtype)
         w = self.w_table[torch.remainder(it, self.period[idx]), :, :, idx]  # [F, N, N]
         r_hat = self._estimate(idx)
-        theta, *tables, gnorm, berr = self._update_fn(
+        new = self._update_fn(
             self.theta[..., idx],
-            self.sT1[:, idx],
-            self.aT1[:, idx],
+            self.runs.s_t1[:, idx],
+            self.runs.a_t1[:, idx],
             self.coupled[idx],
             r_hat,
             alpha,
@@ -448,11 +491,19 @@ class FusedNewsvendorNetPG:
             scale=self.scale,
             s_max=self.s_max,
         )
-        self.theta[..., idx] = theta
-        for dst, src in zip(self._tables, tables):
+        self.theta[..., idx] = new.theta
+        for dst, src in zip(self.run_tables, new.tables):
             dst[..., idx] = src
         if record is not None:
-            record(it, idx, self.res[0, idx], r_hat, gnorm, berr, alpha, self.run_steps[idx])
+            values = (
+                self.runs.res[0, idx],
+                r_hat,
+                new.grad_norm,
+                new.belief_error,
+                alpha,
+                self.runs.steps[idx],
+            )
+            record(it, idx, dict(zip(METRICS, values, strict=True)))
         self.it[idx] = it + 1
 
     def set_parameters(self, theta: torch.Tensor) -> None:
@@ -462,10 +513,10 @@ class FusedNewsvendorNetPG:
             raise ValueError(
                 f"theta has shape {tuple(theta.shape)}; expected {expected} (runs, holder, owner, K, 2)."
             )
-        if bool((self.need >= 0).any()):
+        if bool((self.queue.need >= 0).any()):
             raise RuntimeError("set_parameters() needs every run idle (between run() calls).")
         self.theta = theta.to(self.dtype).permute(1, 2, 3, 4, 0).contiguous()
-        self._tables = list(sampling_tables(self.theta, self.coupled, self.s_max))
+        self.run_tables = sampling_tables(self.theta, self.coupled, self.s_max)
 
     def parameters(self) -> torch.Tensor:
         """The copies in the standard layout ``[B, N_holder, N_owner, K, 2]``."""
@@ -475,14 +526,15 @@ class FusedNewsvendorNetPG:
         """Runs every run for ``n_iterations`` more iterations, each from a fresh episode.
 
         Returns a TensorDict with batch ``[n_iterations, n_configs, R]`` and the
-        metrics of :data:`netpg_torchrl.trainers.METRICS` (``reward``: the main job's
-        ``sum gamma^(k/2) r`` from ``s_T1``; ``return_estimate``: ``hat R``; ``grad_norm``,
-        ``belief_error``, ``alpha``; ``env_steps``: the env steps that iteration's jobs took).
+        metrics of :data:`netpg_torchrl.functional.metrics.METRICS` (``reward``: the main
+        job's ``sum gamma^(k/2) r`` from ``s_T1``; ``return_estimate``: ``hat R``;
+        ``grad_norm``, ``belief_error``, ``alpha``; ``env_steps``: the env steps that
+        iteration's jobs took).
         """
         if n_iterations < 1:
             raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
         T, B = int(n_iterations), self.B
-        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in _METRIC_NAMES}
+        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in METRICS}
         self._target = self.it + T
         first = self.it.clone()
         bar = None
@@ -491,15 +543,15 @@ class FusedNewsvendorNetPG:
 
             bar = tqdm(total=T * B, desc="NetPG (fused)", unit="run-it")
 
-        def record(it, idx, *values):
+        def record(it, idx, metrics):
             row = it - first[idx]
-            for key, val in zip(_METRIC_NAMES, values):
+            for key, val in metrics.items():
                 out[key][row, idx] = val.to(torch.float64)
             if bar is not None:
                 bar.update(idx.numel())
 
-        self._begin((self.need < 0).nonzero().squeeze(1))
-        self._drive(record, updates=True, until=lambda: bool((self.need < 0).all()))
+        self._begin((self.queue.need < 0).nonzero().squeeze(1))
+        self._drive(record, updates=True, until=lambda: bool((self.queue.need < 0).all()))
         if bar is not None:
             bar.close()
         C = len(self.specs)

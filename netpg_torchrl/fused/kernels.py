@@ -2,7 +2,9 @@
 
 Everything is laid out *batch-last* (``[..., P]`` over rollout slots) so the short
 reductions over agents and actions vectorise over slots. No state, no RNG: the
-engine passes uniforms in, and :func:`slot_step` can be wrapped by ``torch.compile``.
+engine passes uniforms in, and :func:`slot_step` and :func:`update_math` can be
+wrapped by ``torch.compile`` (their state structures, :mod:`netpg_torchrl.fused.state`,
+are named tuples, i.e. pytrees).
 
 **exp and its slow path.** torch's CPU ``exp`` (and ``softmax`` / ``logsumexp``, which
 call it) leaves its vectorised path for any argument outside about ``[-87, 87]``,
@@ -16,18 +18,33 @@ resolution of the sampler's CDF (``~6e-8``).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 
 from netpg_torchrl.envs.newsvendor_math import newsvendor_step
+from netpg_torchrl.functional.metrics import (
+    belief_error_from_sq,
+    belief_sq_distance,
+    mean_holder_norm,
+)
 from netpg_torchrl.functional.policy import (
     EXP_FLOOR,
     floored_logsumexp,
     others_index,
 )
 from netpg_torchrl.functional.score import paper_score_bl
+from netpg_torchrl.fused.state import SamplingTables, SlotState
 from netpg_torchrl.transforms.consensus import consensus_mix
 
-__all__ = ["FAST_SPAN", "sampling_tables", "sample_actions", "slot_step", "update_math"]
+__all__ = [
+    "FAST_SPAN",
+    "UpdateResult",
+    "sampling_tables",
+    "sample_actions",
+    "slot_step",
+    "update_math",
+]
 
 #: Largest slope span ``max |theta(k, 2)| * s_max`` for which the one-exp sampler is
 #: valid: its exponents then stay within ``[-80, span / 2]`` and the weights within
@@ -35,9 +52,7 @@ __all__ = ["FAST_SPAN", "sampling_tables", "sample_actions", "slot_step", "updat
 FAST_SPAN = 60.0
 
 
-def sampling_tables(
-    theta: torch.Tensor, coupled: torch.Tensor, s_max: float
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def sampling_tables(theta: torch.Tensor, coupled: torch.Tensor, s_max: float) -> SamplingTables:
     """Shifted tables for sampling eq. ``eq_policy`` with few, small exponents.
 
     With ``a = theta(k, 1)``, ``b = theta(k, 2)`` the logits are ``x^i_j(k) = a + b s_j``,
@@ -58,8 +73,9 @@ def sampling_tables(
         s_max: the largest inventory.
 
     Returns:
-        ``(a_own [N, K, *B], b_own, a_oth [N, N-1, K, *B], b_oth, span [*B])`` where
-        ``span`` is ``max |b| s_max`` over the slopes the run's policy uses.
+        :class:`~netpg_torchrl.fused.state.SamplingTables` ``(a_own [N, K, *B], b_own,
+        a_oth [N, N-1, K, *B], b_oth, span [*B])`` where ``span`` is ``max |b| s_max``
+        over the slopes the run's policy uses.
     """
     n = theta.shape[0]
     oj = others_index(n).to(theta.device)
@@ -74,7 +90,7 @@ def sampling_tables(
     a_o = torch.where(coupled, a_o - c.unsqueeze(1), 0.0)
     b_o = torch.where(coupled, b_o, 0.0)
     slope = torch.where(coupled, b.abs().amax((0, 1, 2)), b_own.abs().amax((0, 1)))
-    return a_own, b_own, a_o, b_o, slope * s_max
+    return SamplingTables(a_own, b_own, a_o, b_o, slope * s_max)
 
 
 def sample_actions(
@@ -115,23 +131,9 @@ def sample_actions(
 
 
 def slot_step(
-    inv: torch.Tensor,
-    phase: torch.Tensor,
-    k: torch.Tensor,
-    horizon: torch.Tensor,
-    acc: torch.Tensor,
-    active: torch.Tensor,
-    is_main: torch.Tensor,
-    s_t1: torch.Tensor,
-    p_t1: torch.Tensor,
-    a_t1: torch.Tensor,
-    r_t1: torch.Tensor,
-    s_next: torch.Tensor,
+    state: SlotState,
+    tables: SamplingTables,
     u: torch.Tensor,
-    a_own: torch.Tensor,
-    b_own: torch.Tensor,
-    a_oth: torch.Tensor | None,
-    b_oth: torch.Tensor | None,
     oj: torch.Tensor,
     disc: torch.Tensor,
     *,
@@ -139,21 +141,38 @@ def slot_step(
     demand: float,
     opportunity_cost: float,
     inventory_cost: float,
-) -> tuple[torch.Tensor, ...]:
+) -> SlotState:
     """One step of every rollout slot (Algorithm ``alg_est_PG``): act, eq. ``eq_inv_dy``,
     accumulate ``sum_k gamma^(k/2) r_k`` over ``0 <= k <= horizon``.
 
-    ``k`` counts steps since the slot's sum starts (a main trajectory starts at
+    ``state.k`` counts steps since the slot's sum starts (a main trajectory starts at
     ``-T1`` and reaches ``k = 0`` at ``s_T1``); a main slot at ``k = 0`` records
     ``(s_T1, phase, a_T1, r_T1, s_{T1+1})``, what the value rollouts and the score need.
-    A slot stops (``active`` false) after its ``k = horizon`` step. Returns
-    ``(inv, phase, k, acc, active, s_t1, p_t1, a_t1, r_t1, s_next)``.
+    A slot stops (``active`` false) after its ``k = horizon`` step.
+
+    Args:
+        state: every slot's :class:`~netpg_torchrl.fused.state.SlotState`.
+        tables: the slots' :class:`~netpg_torchrl.fused.state.SamplingTables`
+            (``span`` is not read).
+        u: uniforms ``[N, P]`` for the actions.
+        oj: :func:`~netpg_torchrl.functional.policy.others_index` of ``N``.
+        disc: ``gamma^(k/2)`` for ``k = 0, 1, ...`` (the last entry is used beyond).
+        fast: see :func:`sample_actions`.
+        demand, opportunity_cost, inventory_cost: the game
+            (:meth:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams.step_kwargs`).
+
+    Returns:
+        The next :class:`~netpg_torchrl.fused.state.SlotState` (``horizon`` and
+        ``is_main`` passed through).
     """
-    a = sample_actions(inv, u, a_own, b_own, a_oth, b_oth, oj, fast=fast)
-    at_t1 = active & is_main & (k == 0)
-    s_t1 = torch.where(at_t1, inv, s_t1)
-    p_t1 = torch.where(at_t1, phase, p_t1)
-    a_t1 = torch.where(at_t1, a, a_t1)
+    inv, phase, k, active = state.inv, state.phase, state.k, state.active
+    a = sample_actions(
+        inv, u, tables.a_own, tables.b_own, tables.a_oth, tables.b_oth, oj, fast=fast
+    )
+    at_t1 = active & state.is_main & (k == 0)
+    s_t1 = torch.where(at_t1, inv, state.s_t1)
+    p_t1 = torch.where(at_t1, phase, state.p_t1)
+    a_t1 = torch.where(at_t1, a, state.a_t1)
     r, inv2, phase2 = newsvendor_step(
         inv.T,
         phase,
@@ -163,14 +182,40 @@ def slot_step(
         inventory_cost=inventory_cost,
     )
     inv2 = inv2.T
-    r_t1 = torch.where(at_t1, r, r_t1)
-    s_next = torch.where(at_t1, inv2, s_next)
+    r_t1 = torch.where(at_t1, r, state.r_t1)
+    s_next = torch.where(at_t1, inv2, state.s_next)
     live = active & (k >= 0)
     w = disc[k.clamp(0, disc.shape[0] - 1)]  # gamma^(k/2)
-    acc = acc + torch.where(live, w * r, 0.0)
-    active2 = active & (k < horizon)
+    acc = state.acc + torch.where(live, w * r, 0.0)
+    active2 = active & (k < state.horizon)
     k = torch.where(active, k + 1, k)
-    return inv2, phase2, k, acc, active2, s_t1, p_t1, a_t1, r_t1, s_next
+    return SlotState(
+        inv=inv2,
+        phase=phase2,
+        k=k,
+        horizon=state.horizon,
+        acc=acc,
+        active=active2,
+        is_main=state.is_main,
+        s_t1=s_t1,
+        p_t1=p_t1,
+        a_t1=a_t1,
+        r_t1=r_t1,
+        s_next=s_next,
+    )
+
+
+class UpdateResult(NamedTuple):
+    """What :func:`update_math` returns for ``F`` updated runs."""
+
+    theta: torch.Tensor
+    """``[N_h, N_o, K, 2, F]``: the copies after the step and the consensus round."""
+    tables: SamplingTables
+    """The runs' new :class:`~netpg_torchrl.fused.state.SamplingTables`."""
+    grad_norm: torch.Tensor
+    """``[F]``: ``(1/N) sum_i ||hat(nabla)_i u_i||``."""
+    belief_error: torch.Tensor
+    """``[F]``: ``1/(N(N-1)) sum_{i != j} ||theta_j - hat theta^i_j||`` (0 for independent runs)."""
 
 
 def update_math(
@@ -184,25 +229,21 @@ def update_math(
     *,
     scale: float,
     s_max: float,
-) -> tuple[torch.Tensor, ...]:
+) -> UpdateResult:
     """One iteration's parameter update for ``F`` runs whose rollouts are all in.
 
     Gradient ``hat(nabla)_i u_i = scale * hat R * score`` (eq. ``eq_def_sg``, closed-form
     score of :func:`~netpg_torchrl.functional.score.paper_score_bl`), the step
     eq. ``eq_pg`` on each owner's own copy, one consensus round eq. ``eq_local_update``
     (:func:`~netpg_torchrl.transforms.consensus_mix`, owners pinned) and the new
-    sampling tables.
+    sampling tables. The diagnostics are those of :mod:`netpg_torchrl.functional.metrics`.
 
     Args:
         theta: copies ``[N_h, N_o, K, 2, F]``; ``s_t1 [N, F]``, ``a_t1 [N, F]``: the
             state and joint action at ``T1``; ``coupled [F]``; ``r_hat [F]``;
             ``alpha [F]``: step sizes; ``weights [F, N, N]``: this round's ``W``.
-
-    Returns:
-        ``(theta [N, N, K, 2, F], a_own, b_own, a_oth, b_oth, span, grad_norm [F],
-        belief_error [F])`` with the tables of :func:`sampling_tables`, the paper's
-        ``(1/N) sum_i ||hat(nabla)_i u_i||`` and belief error
-        ``1/(N(N-1)) sum_{i != j} ||theta_j - hat theta^i_j||`` (0 for independent runs).
+        scale: :func:`~netpg_torchrl.functional.returns.gradient_scale`.
+        s_max: the largest inventory.
     """
     n = theta.shape[0]
     grad = (scale * r_hat) * paper_score_bl(theta, s_t1, a_t1, coupled)  # [N, K, 2, F]
@@ -210,9 +251,8 @@ def update_math(
     stepped = theta.clone()
     stepped[ar, ar] += alpha * grad
     mixed = consensus_mix(stepped.permute(4, 0, 1, 2, 3), weights, param_ndim=2)  # [F, N, N, K, 2]
-    own = mixed.diagonal(dim1=1, dim2=2).movedim(-1, 1).unsqueeze(1)  # [F, 1, N, K, 2]
-    dist = (mixed - own).square().flatten(3).sum(-1).sqrt()  # [F, N, N], zero diagonal
-    berr = torch.where(coupled, dist.sum((1, 2)) / max(n * (n - 1), 1), 0.0)
-    gnorm = grad.square().sum((1, 2)).sqrt().mean(0)
+    sq = belief_sq_distance(mixed, batch_dims=3)  # [F, N, N], zero diagonal
+    berr = torch.where(coupled, belief_error_from_sq(sq), 0.0)
+    gnorm = mean_holder_norm(grad.square().sum((1, 2)), dim=0)
     new = mixed.permute(1, 2, 3, 4, 0)
-    return (new, *sampling_tables(new, coupled, s_max), gnorm, berr)
+    return UpdateResult(new, sampling_tables(new, coupled, s_max), gnorm, berr)

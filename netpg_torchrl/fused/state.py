@@ -1,0 +1,127 @@
+"""The fused engine's state as named tuples of batch-last tensors: slots, sampling tables, runs.
+
+Batch-last (``[..., P]`` over rollout slots, ``[..., B]`` over runs) is what vectorises
+the short reductions over agents and actions on a CPU, so a TensorDict (batch-first)
+does not fit; a :class:`~typing.NamedTuple` does, and it is a pytree, so
+``torch.compile`` takes and returns it as it would a tuple of tensors.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+__all__ = ["RunState", "SamplingTables", "SlotState"]
+
+
+class SlotState(NamedTuple):
+    """What :func:`~netpg_torchrl.fused.kernels.slot_step` reads and writes, per slot ``[..., P]``.
+
+    A slot's sum runs over ``0 <= k <= horizon``; a main job starts at ``k = -T1`` and
+    records the branching point ``(s_T1, phase, a_T1, r_T1, s_{T1+1})`` at ``k = 0``.
+    """
+
+    inv: torch.Tensor
+    """``[N, P]`` float: inventories before the next step."""
+    phase: torch.Tensor
+    """``[P]`` int: ``t mod N``."""
+    k: torch.Tensor
+    """``[P]`` int: steps since the slot's discounted sum starts (negative during burn-in)."""
+    horizon: torch.Tensor
+    """``[P]`` int: ``T2``, the last ``k`` that enters the sum."""
+    acc: torch.Tensor
+    """``[P]`` float: ``sum_k gamma^(k/2) r_k`` so far."""
+    active: torch.Tensor
+    """``[P]`` bool: the slot's job still steps."""
+    is_main: torch.Tensor
+    """``[P]`` bool: the job is a main trajectory (it records the branching point)."""
+    s_t1: torch.Tensor
+    """``[N, P]`` float: ``s_T1``."""
+    p_t1: torch.Tensor
+    """``[P]`` int: the phase at ``T1``."""
+    a_t1: torch.Tensor
+    """``[N, P]`` int: ``a_T1``."""
+    r_t1: torch.Tensor
+    """``[P]`` float: ``r(s_T1, a_T1)``."""
+    s_next: torch.Tensor
+    """``[N, P]`` float: ``s_{T1+1}``."""
+
+    @classmethod
+    def zeros(cls, n_agents: int, n_slots: int, dtype: torch.dtype) -> SlotState:
+        """Every slot free (inactive), all zeros."""
+        f = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
+        i = lambda *s: torch.zeros(*s, dtype=torch.int64)  # noqa: E731
+        N, P = n_agents, n_slots
+        return cls(
+            inv=f(N, P),
+            phase=i(P),
+            k=i(P),
+            horizon=i(P),
+            acc=f(P),
+            active=torch.zeros(P, dtype=torch.bool),
+            is_main=torch.zeros(P, dtype=torch.bool),
+            s_t1=f(N, P),
+            p_t1=i(P),
+            a_t1=i(N, P),
+            r_t1=f(P),
+            s_next=f(N, P),
+        )
+
+
+class SamplingTables(NamedTuple):
+    """Pre-shifted tables for sampling eq. ``eq_policy``, batch-last ``[..., *B]``.
+
+    Built by :func:`~netpg_torchrl.fused.kernels.sampling_tables` per run and copied
+    into a slot when the slot takes one of the run's jobs.
+    """
+
+    a_own: torch.Tensor
+    """``[N, K, *B]``: shifted offsets of each holder's own logits."""
+    b_own: torch.Tensor
+    """``[N, K, *B]``: slopes of each holder's own logits."""
+    a_oth: torch.Tensor | None
+    """``[N, N-1, K, *B]``: shifted offsets of the others' logits (zero for independent
+    runs; ``None`` when no slot holds a coupled run)."""
+    b_oth: torch.Tensor | None
+    """``[N, N-1, K, *B]``: slopes of the others' logits (as ``a_oth``)."""
+    span: torch.Tensor
+    """``[*B]``: ``max |b| s_max`` over the slopes the policy uses (0 for a free slot)."""
+
+    @classmethod
+    def zeros_like(cls, tables: SamplingTables, n: int) -> SamplingTables:
+        """Tables of the same dtypes and leading shapes with a last dim of ``n``, all zeros."""
+        return cls(*(torch.zeros(*t.shape[:-1], n, dtype=t.dtype) for t in tables))
+
+
+class RunState(NamedTuple):
+    """What each run keeps of its current iteration between its jobs, batch-last ``[..., B]``."""
+
+    res: torch.Tensor
+    """``[3, B]`` float: the sums of the main job (``hat Q``), ``hat V(s_T1)`` and
+    ``hat V(s_{T1+1})``."""
+    s_t1: torch.Tensor
+    """``[N, B]`` float: ``s_T1`` of the main job."""
+    a_t1: torch.Tensor
+    """``[N, B]`` int: ``a_T1`` of the main job."""
+    r_t1: torch.Tensor
+    """``[B]`` float: ``r(s_T1, a_T1)``."""
+    v_inv: torch.Tensor
+    """``[N, 2, B]`` float: start inventories of the two value jobs (``s_T1``, ``s_{T1+1}``)."""
+    v_phase: torch.Tensor
+    """``[2, B]`` int: start phases of the two value jobs."""
+    steps: torch.Tensor
+    """``[B]`` int: env steps the iteration's finished jobs took."""
+
+    @classmethod
+    def zeros(cls, n_agents: int, n_runs: int, dtype: torch.dtype) -> RunState:
+        N, B = n_agents, n_runs
+        return cls(
+            res=torch.zeros(3, B, dtype=dtype),
+            s_t1=torch.zeros(N, B, dtype=dtype),
+            a_t1=torch.zeros(N, B, dtype=torch.int64),
+            r_t1=torch.zeros(B, dtype=dtype),
+            v_inv=torch.zeros(N, 2, B, dtype=dtype),
+            v_phase=torch.zeros(2, B, dtype=torch.int64),
+            steps=torch.zeros(B, dtype=torch.int64),
+        )
