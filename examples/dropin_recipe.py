@@ -6,7 +6,9 @@ logger. You add four pieces (marked ``NetPG``):
 1. a coupled policy built from the env's specs (``make_coupled_policy``);
 2. the two-horizon collector (one ``(s_T1, a_T1, hat Q)`` sample per run and lane);
 3. ``NetPGLoss`` (eq. ``eq_def_sg``), here with a learned state-value baseline
-   because VMAS cannot be reset to a saved state;
+   because VMAS cannot be reset to a saved state: the ``LearnedBaseline`` module
+   writes ``b(s_T1)`` before the policy loss, and its ``loss_baseline`` term
+   (``LearnedBaselineLoss``) is fitted with its own optimizer after it;
 4. the consensus transform that mixes every agent's beliefs about the others
    after each step (eq. ``eq_local_update``).
 
@@ -29,7 +31,11 @@ from netpg_torchrl.envs.batching import ReshapeBatch
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules import make_coupled_policy
 from netpg_torchrl.objectives import NetPGLoss, PolynomialDecay
-from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
+from netpg_torchrl.objectives.learned_baseline import (
+    LearnedBaseline,
+    LearnedBaselineLoss,
+    fit_baseline,
+)
 from netpg_torchrl.transforms import ConsensusTransform
 
 R, M = 2, 16  # independent runs, two-horizon samples per run and iteration
@@ -62,13 +68,14 @@ def main() -> None:
         n_agents=n_agents,
         obs_dim=env.observation_spec["agents", "observation"].shape[-1],
     )
+    baseline_loss = LearnedBaselineLoss(baseline)  # loss_baseline: regress b on hat Q
+    baseline_optimizer = baseline.make_optimizer()  # Adam, the baseline's own
     collector = TwoHorizonCollector(
         env,
         policy,
         gamma=GAMMA,
         estimator="q",
         generator=torch.Generator().manual_seed(2),  # the horizons T1, T2
-        postproc=baseline,  # writes b(s_T1) with the old fit, then fits on the batch
     )
     loss_fn = NetPGLoss(policy, estimator="q", gamma=GAMMA, subtract_baseline=True)
     consensus = ConsensusTransform(graph_from_name("tv_star", n_agents), inplace=True)
@@ -78,11 +85,14 @@ def main() -> None:
     # ---- your logger and loop, unchanged apart from the NetPG calls
     logger = CSVLogger("dropin_recipe", log_dir=tempfile.mkdtemp())
     for it, batch in enumerate(collector):
+        batch = baseline(batch)  # b(s_T1), fitted on earlier batches only
         out = loss_fn(batch)
         optimizer.zero_grad()
         out["loss_netpg"].backward()  # every holder's gradient reaches only its own theta_i
         optimizer.step()
         schedule.step()
+        # only now fit b on this batch: it never sees the actions it was subtracted from
+        fit_baseline(baseline_loss, baseline_optimizer, batch)
         consensus(policy.copies)  # beliefs hat(theta)^i_j move towards theta_j
         logger.log_scalar("reward", out["reward_estimate"].mean().item(), step=it)
         print(

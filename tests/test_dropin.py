@@ -166,3 +166,104 @@ def test_unknown_batch_shapes_are_rejected():
         make_batched_env(odd_fn, (2, 1))
     td = TensorDict({}, batch_size=[])
     assert td.batch_size == ()
+
+
+# ------------------------------------- the learned baseline: module, loss term, trainer
+def _nv_fn(batch_size, seed):
+    from netpg_torchrl.envs import NewsvendorEnv
+
+    return NewsvendorEnv(n_agents=3, batch_size=batch_size, seed=seed)
+
+
+def _lb_trainer(**kw):
+    kw = {"n_replications": 2, "estimator": "learned_baseline", "seed": 1, "verbose": False, **kw}
+    return make_dropin_netpg(_nv_fn, **kw)
+
+
+def test_learned_baseline_is_a_trainer_module_not_a_postproc():
+    from netpg_torchrl.objectives.learned_baseline import LearnedBaselineLoss
+
+    trainer = _lb_trainer()
+    assert trainer.collector.postproc is None
+    assert isinstance(trainer.baseline_loss, LearnedBaselineLoss)
+    assert trainer.baseline is trainer.baseline_loss.baseline
+    assert isinstance(trainer.baseline_optimizer, torch.optim.Adam)
+    # the warm-up batch fitted b (and stepped the trainer's optimizer) before any policy step
+    assert trainer.iteration == 0 and trainer.baseline.n_fits.tolist() == [1, 1]
+    trainer.step()
+    state = trainer.state_dict()
+    assert "postproc" not in state
+    assert set(state["baseline"]) == {"module", "optimizer"}
+    assert torch.equal(state["baseline"]["module"]["loc"], trainer.baseline.loc)
+    assert state["baseline"]["optimizer"]["state"][0]["step"] == 2
+    assert (
+        make_dropin_netpg(_finite_fn, n_replications=2, verbose=False).state_dict()["baseline"]
+        is None
+    )
+
+
+def test_policy_loss_sees_the_baseline_from_before_the_fit():
+    trainer = _lb_trainer()
+    seen = {}
+    loss_forward = trainer.loss.forward
+
+    def spy(td):
+        bl = trainer.baseline
+        seen["used"] = td["agents", "baseline"].clone()
+        seen["now"] = bl.value(td[trainer.policy.observation_key]).detach().clone()
+        seen["n_fits"] = bl.n_fits.clone()
+        return loss_forward(td)
+
+    trainer.loss.forward = spy
+    before = trainer.baseline.n_fits.clone()
+    trainer.step()
+    # the loss ran before this batch's fit, with the value the baseline had then
+    assert torch.equal(seen["n_fits"], before)
+    assert torch.equal(seen["used"], seen["now"])
+    assert (trainer.baseline.n_fits == before + 1).all()  # ... and the fit came after
+
+
+def test_a_learned_baseline_as_postproc_is_taken_over_with_a_warning():
+    # the 0.1 recipe: TwoHorizonCollector(..., postproc=LearnedBaseline(...)) + NetPGTrainer
+    from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
+    from netpg_torchrl.trainers.netpg import NetPGTrainer
+
+    reference = _lb_trainer(baseline_warmup=0).train(3)
+    parts = _lb_trainer(baseline_warmup=0)
+    old = parts.baseline
+    obs_dim = parts.collector.env.observation_spec[old.observation_key].shape[-1]
+    baseline = LearnedBaseline(
+        n_replications=2, n_agents=3, obs_dim=obs_dim, observation_key=old.observation_key
+    )
+    baseline.load_state_dict(old.state_dict())
+    parts.collector.postproc = baseline
+    with pytest.warns(FutureWarning, match="postproc is a LearnedBaseline.*baseline_loss="):
+        trainer = NetPGTrainer(
+            collector=parts.collector,
+            loss=parts.loss,
+            consensus=parts.consensus,
+            alpha0=0.1,
+            beta=0.5,
+        )
+    assert trainer.baseline is baseline
+    got = trainer.train(3)
+    for key in reference.keys():
+        assert torch.equal(got[key], reference[key]), key
+
+
+def test_trainer_state_and_trainer_must_agree_on_the_baseline():
+    from netpg_torchrl.trainers.netpg import NetPGTrainer
+
+    with_bl = _lb_trainer()
+    without = make_dropin_netpg(_nv_fn, n_replications=2, estimator="q", seed=1, verbose=False)
+    with pytest.raises(ValueError, match="disagree on the learned baseline: the state has one"):
+        without.load_state_dict(with_bl.state_dict())
+    with pytest.raises(ValueError, match="disagree on the learned baseline: the state has none"):
+        with_bl.load_state_dict(without.state_dict())
+    with pytest.raises(ValueError, match="baseline_optimizer= needs baseline_loss="):
+        NetPGTrainer(
+            collector=without.collector,
+            loss=without.loss,
+            alpha0=0.1,
+            baseline_optimizer=torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0),
+        )

@@ -95,6 +95,11 @@ def test_one_hot_and_single_multicategorical_specs_encode_actions():
     )
     assert isinstance(onehot.head, EncodedActionHead)
     td_o, td_i, td_m = _act(onehot), _act(index), _act(multi)
+    # the wrapped head's outputs are declared too: out_keys is what forward wrote
+    assert onehot.out_keys[-1] == ("agents", "logits")
+    assert onehot.replication_dims == 1
+    for policy, td in ((onehot, td_o), (multi, td_m)):
+        assert set(policy.out_keys) <= set(td.keys(True, True))
     assert td_o["agents", "action"].shape == (R, N, K)
     assert td_o["agents", "action"].dtype == torch.bool  # the spec's dtype
     assert torch.equal(td_o["agents", "action"].long().argmax(-1), td_i["agents", "action"])

@@ -167,6 +167,28 @@ def test_policy_writes_gaussian_keys():
     assert td["agents", "action_log_prob"].shape == (R, L, N)
     assert td["agents", "loc"].shape == td["agents", "scale"].shape == (R, L, N, A)
     assert pol.holder_log_prob_sum(td).shape == (R, L, N)
+    assert pol.out_keys == [
+        ("agents", "action"),
+        ("agents", "action_log_prob"),
+        ("agents", "loc"),
+        ("agents", "scale"),
+    ]
+    assert set(td.keys(True, True)) - {("agents", "observation")} == set(pol.out_keys)
+    assert pol.replication_dims == 1
+
+
+@pytest.mark.parametrize("coupled", [True, False])
+def test_head_uses_the_functional_coupling_bit_for_bit(coupled):
+    from netpg_torchrl.functional.policy import coupled_logits, own_coupled_logits
+
+    head = _head(coupled=coupled)
+    obs = _obs()
+    x = head.features(head.copies.get("net"), obs, 1)  # [R, L, N_h, N_o, A]
+    loc, _ = head.holder_params(obs)
+    assert torch.equal(loc, coupled_logits(x, dim=-2) if coupled else x)
+    if coupled:
+        acting, _ = head.acting_params(obs)
+        assert torch.equal(acting, own_coupled_logits(x))
 
 
 def test_bad_copies_are_rejected():

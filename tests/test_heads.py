@@ -298,7 +298,55 @@ def test_policy_writes_documented_keys():
     )
     assert ("agents", "loc") not in td.keys(True)
     assert policy.in_keys == [INV_KEY]
-    assert policy.out_keys == [("agents", "action"), ("agents", "action_log_prob")]
+    # out_keys lists exactly what forward wrote (nothing more, nothing less)
+    assert policy.out_keys == [
+        ("agents", "action"),
+        ("agents", "action_log_prob"),
+        ("agents", "logits"),
+    ]
+    written = set(td.keys(True, True)) - {INV_KEY}
+    assert written == set(policy.out_keys)
+
+
+def test_act_is_a_method_of_the_head():
+    # a normal method, not attached after the class body
+    assert "act" in vars(CoupledCategoricalHead)
+    head = _paper_head()
+    inv = _inventory()
+    out = head.act(inv, _gen(4))  # deterministic defaults to False
+    assert set(out) == {"action", "log_prob", *head.extra_outputs}
+    again = head.act(inv, _gen(4), False)
+    assert torch.equal(out["action"], again["action"])
+    mode = head.act(inv, None, deterministic=True)
+    assert torch.equal(mode["action"], head.acting_logits(inv).argmax(-1))
+
+
+def test_head_uses_the_functional_coupling_bit_for_bit():
+    from netpg_torchrl.functional.policy import coupled_logits, own_coupled_logits
+
+    head = _paper_head()
+    inv = _inventory()
+    x = head.features(head.copies, inv, 1)  # [R, L, N_h, N_o, K]
+    assert torch.equal(head.acting_logits(inv), own_coupled_logits(x))
+    assert torch.equal(head.holder_logits(inv), coupled_logits(x, dim=-2))
+
+
+def test_policy_replication_dims_come_from_the_copies():
+    policy = _policy()
+    assert policy.replication_shape == (R,) and policy.replication_dims == 1
+    two = CoupledPolicy(_paper_head(rep=(2, 3)), observation_key=INV_KEY)
+    assert two.replication_shape == (2, 3) and two.replication_dims == 2
+
+
+def test_undeclared_head_output_is_an_error():
+    class Chatty(CoupledCategoricalHead):
+        def act(self, obs, generator, deterministic=False):
+            return {**super().act(obs, generator, deterministic), "entropy": obs[..., 0]}
+
+    head = Chatty(_paper_copies(), features=InventoryLinearFeatures())
+    policy = CoupledPolicy(head, observation_key=INV_KEY, generator=_gen(0))
+    with pytest.raises(KeyError, match="returned 'entropy'.*extra_outputs"):
+        policy(_obs_td())
 
 
 def test_policy_custom_action_key_puts_log_prob_beside_it():

@@ -237,3 +237,115 @@ def test_loss_accepts_any_batch_of_the_documented_layout():
     )
     out = NetPGLoss(policy, estimator="q", gamma=GAMMA)(td)
     assert torch.isfinite(out["loss_netpg"])
+
+
+# ------------------------------------------------ a TorchRL LossModule like the others
+def test_loss_is_printable_and_declares_its_keys():
+    policy, batch = _setup("td")
+    loss = NetPGLoss(policy, estimator="td", gamma=GAMMA, subtract_baseline=True)
+    text = repr(loss)
+    assert "NetPGLoss" in text and "loss_netpg" in text
+    a = "agents"
+    assert loss.in_keys == [
+        INV_KEY,
+        (a, "action"),
+        (a, "q_value"),
+        (a, "value"),
+        (a, "reward_T1"),
+        (a, "next_value"),
+        (a, "baseline"),
+        "valid",
+    ]
+    assert loss.out_keys == ["loss_netpg", "reward_estimate", "return_estimate"]
+    q = NetPGLoss(policy, estimator="q", gamma=GAMMA)
+    assert q.in_keys == [INV_KEY, (a, "action"), (a, "q_value"), "valid"]
+    assert set(q.out_keys) == set(q(batch).keys())
+    q.set_keys(q_value=(a, "q"))
+    assert (a, "q") in q.in_keys and (a, "q_value") not in q.in_keys
+
+
+def test_scale_is_a_buffer():
+    policy, _ = _setup("q")
+    loss = NetPGLoss(policy, estimator="q", gamma=GAMMA)
+    assert "scale" in dict(loss.named_buffers())
+    assert loss.scale.item() == 1 / (1 - GAMMA)
+    assert NetPGLoss(policy, estimator="q", gamma=GAMMA, unbiased_scale=False).scale.item() == 1.0
+    # a buffer, not a parameter: SGD on the loss's parameters never touches it
+    assert all(p is not loss.scale for p in loss.parameters())
+
+
+def test_reductions():
+    policy, batch = _setup("advantage")
+    out = {}
+    for red in ("sum", "mean", "none"):
+        out[red] = NetPGLoss(policy, estimator="advantage", gamma=GAMMA, reduction=red)(batch)
+    terms = out["none"]["loss_netpg"]
+    assert terms.shape == (R, N)
+    # L_{r,i} = -c hat R_i sum_n log pi_n under holder i's view
+    score = policy.holder_log_prob_sum(batch)
+    expected = -_r_hat(batch, "advantage") * score / (1 - GAMMA)
+    torch.testing.assert_close(terms, expected)
+    torch.testing.assert_close(out["sum"]["loss_netpg"], terms.sum())
+    torch.testing.assert_close(out["mean"]["loss_netpg"], terms.sum() / (R * N))
+    # the default is the sum: every run gets its own gradient, whatever R is
+    default = NetPGLoss(policy, estimator="advantage", gamma=GAMMA)(batch)["loss_netpg"]
+    assert torch.equal(default, out["sum"]["loss_netpg"])
+    with pytest.raises(ValueError, match="reduction='max' is not one of"):
+        NetPGLoss(policy, estimator="q", gamma=GAMMA, reduction="max")
+
+
+def test_per_run_gradient_does_not_depend_on_the_other_runs():
+    # the sum reduction: run 0's gradient is the same alone or beside R - 1 others
+    policy, batch = _setup("q")
+    loss = NetPGLoss(policy, estimator="q", gamma=GAMMA)
+    loss(batch)["loss_netpg"].backward()
+    full = policy.copies["theta"].grad[0].clone()
+    policy.zero_grad()
+    loss(batch.exclude("valid").set("valid", torch.arange(R) == 0))["loss_netpg"].backward()
+    torch.testing.assert_close(policy.copies["theta"].grad[0], full)
+
+
+def _with_samples(batch: TensorDict, m: int) -> TensorDict:
+    """``[R]`` -> ``[R, m]``: ``m`` copies of each run's sample (hat Q scaled per copy)."""
+    out = batch.unsqueeze(1).expand(R, m).clone()
+    scale = torch.arange(1, m + 1, dtype=torch.float64).view(1, m, 1, 1)
+    out.set(("agents", "q_value"), out.get(("agents", "q_value")) * scale)
+    return out
+
+
+def test_replication_dims_default_to_the_policy_and_can_be_given():
+    policy, batch = _setup("q")
+    assert policy.replication_dims == 1
+    td = _with_samples(batch, 3)  # batch [R, M=3]
+    terms = NetPGLoss(policy, estimator="q", gamma=GAMMA, reduction="none")
+    per_sample = -td["agents", "q_value"][..., 0] * policy.holder_log_prob_sum(td) / (1 - GAMMA)
+    # the policy's [R]: the M samples of a run are averaged
+    torch.testing.assert_close(terms(td)["loss_netpg"], per_sample.mean(1))
+    summed = NetPGLoss(policy, estimator="q", gamma=GAMMA)(td)["loss_netpg"]
+    torch.testing.assert_close(summed, per_sample.sum() / 3)
+    # explicit: every batch dim is a run, nothing is averaged
+    flat = NetPGLoss(policy, estimator="q", gamma=GAMMA, replication_dims=2)
+    assert flat.replication_dims == 2
+    torch.testing.assert_close(flat(td)["loss_netpg"], per_sample.sum())
+    assert flat(td)["reward_estimate"].shape == (R, 3)
+    with pytest.raises(ValueError, match="replication_dims=2, but its input has batch"):
+        flat(batch)
+    with pytest.raises(ValueError, match="replication_dims=-1 must be an int >= 0"):
+        NetPGLoss(policy, estimator="q", gamma=GAMMA, replication_dims=-1)
+
+
+def test_a_policy_that_declares_no_replication_dims_makes_every_batch_dim_a_run():
+    policy, batch = _setup("q")
+
+    class Bare(torch.nn.Module):  # the interface NetPGLoss needs, without replication_dims
+        in_keys = policy.in_keys
+        action_key = policy.action_key
+
+        def holder_log_prob_sum(self, td):
+            return policy.holder_log_prob_sum(td)
+
+    td = _with_samples(batch, 2)
+    bare = NetPGLoss(Bare(), estimator="q", gamma=GAMMA)
+    assert bare.replication_dims is None
+    two = NetPGLoss(policy, estimator="q", gamma=GAMMA, replication_dims=2)
+    assert torch.equal(bare(td)["loss_netpg"], two(td)["loss_netpg"])

@@ -135,3 +135,47 @@ def test_empty_mask_slice_raises():
 def test_mellowmax_others_needs_two_entries(n):
     with pytest.raises(ValueError, match=f"at least 2 entries along dim -2, got {n}"):
         mellowmax_others(torch.zeros(3, n, 4), dim=-2)
+
+
+# ------------------------------------------- the coupled logits of eq. eq_policy
+def _slow_view(x: torch.Tensor, h: int, n: int) -> torch.Tensor:
+    """``x^h_n - log(1/(N-1) sum_{j != n} exp x^h_j)`` for one holder and agent, ``[K]``."""
+    others = [torch.exp(x[h, j]) for j in range(x.shape[0]) if j != n]
+    return x[h, n] - torch.log(sum(others) / (x.shape[0] - 1))
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_coupled_logits_and_own_view_match_eq_policy_loop(n):
+    from netpg_torchrl.functional.policy import (
+        coupled_logits,
+        own_coupled_logits,
+        own_mellowmax_others,
+    )
+
+    x = torch.randn(3, 2, n, n, 5, generator=_gen(7), dtype=torch.float64) * 3
+    z = coupled_logits(x, dim=-2)
+    own = own_coupled_logits(x)
+    assert z.shape == x.shape and own.shape == (3, 2, n, 5)
+    for r, lane, h in itertools.product(range(3), range(2), range(n)):
+        for a in range(n):
+            torch.testing.assert_close(z[r, lane, h, a], _slow_view(x[r, lane], h, a))
+        torch.testing.assert_close(own[r, lane, h], _slow_view(x[r, lane], h, h))
+        expected = x[r, lane, h, h] - _slow_view(x[r, lane], h, h)
+        torch.testing.assert_close(own_mellowmax_others(x)[r, lane, h], expected)
+    # the acting view is the diagonal of every holder's view
+    torch.testing.assert_close(own, torch.diagonal(z, dim1=-3, dim2=-2).movedim(-1, -2))
+
+
+def test_coupled_logits_keep_the_mellowmax_arithmetic():
+    from netpg_torchrl.functional.policy import coupled_logits
+
+    x = torch.randn(2, 4, 4, 3, generator=_gen(8))
+    assert torch.equal(coupled_logits(x, dim=-2), x - mellowmax_others(x, dim=-2))
+
+
+@pytest.mark.parametrize("shape", [(3, 1, 1, 2), (3, 4, 2), (2, 5)])
+def test_own_view_needs_square_holder_owner_dims(shape):
+    from netpg_torchrl.functional.policy import own_coupled_logits
+
+    with pytest.raises(ValueError, match=r"\[\.\.\., N, N, K\] with N >= 2"):
+        own_coupled_logits(torch.zeros(shape))

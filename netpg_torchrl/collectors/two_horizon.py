@@ -42,8 +42,8 @@ policy input keys, ``action_key``  as the env     ``s_T1`` and ``a_T1`` (the sco
 
 A lane that terminates stops accumulating (terminal states are absorbing with zero
 reward); a replication whose main lane terminates before ``T1`` has no sample at
-``T1`` and contributes a zero gradient (``valid = False``), which keeps the
-estimator unbiased for episodic games.
+``T1`` and contributes a zero gradient (``valid = False``): the absorbing terminal
+state has zero reward and value, so this adds no bias for episodic games.
 """
 
 from __future__ import annotations
@@ -92,9 +92,9 @@ class TwoHorizonCollector:
             broadcast to ``[*R, L, N, 1]``.
         max_steps: guard against runaway loops.
         postproc: optional ``batch -> batch`` applied to every collected batch (as
-            TorchRL collectors' ``postproc``), e.g. a
-            :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline` that writes
-            ``(group, "baseline")`` and then fits itself on the batch.
+            TorchRL collectors' ``postproc``). Not the place for a learned baseline:
+            :class:`~netpg_torchrl.trainers.NetPGTrainer` writes and fits it (see
+            :mod:`netpg_torchrl.objectives.learned_baseline`).
 
     Sub-envs that terminate are reset (``env.maybe_reset``, never to a saved state)
     so that envs which refuse to step after ``done`` (PettingZoo) keep running; a

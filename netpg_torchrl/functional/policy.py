@@ -15,11 +15,14 @@ import torch
 
 __all__ = [
     "EXP_FLOOR",
+    "coupled_logits",
     "floored_logsumexp",
     "floored_softmax",
     "mellowmax",
     "mellowmax_others",
     "others_index",
+    "own_coupled_logits",
+    "own_mellowmax_others",
 ]
 
 
@@ -86,3 +89,40 @@ def mellowmax_others(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
     eye = eye.view(n, n, *([1] * (x.ndim - dim - 1)))
     masked = expanded.masked_fill(eye, float("-inf"))
     return torch.logsumexp(masked, dim + 1) - math.log(n - 1)
+
+
+def coupled_logits(x: torch.Tensor, dim: int = -2) -> torch.Tensor:
+    """Eq. ``eq_policy``: ``z_n = x_n - mellowmax_{j != n} x_j`` for every ``n`` along ``dim``.
+
+    With ``x = [..., N_holder, N_agent, K]`` (every holder's view of every agent) and
+    ``dim=-2`` this is every holder's logits of every agent, ``z^h_n``.
+    """
+    return x - mellowmax_others(x, dim)
+
+
+def own_mellowmax_others(x: torch.Tensor) -> torch.Tensor:
+    """``[..., N_h, N_o, K] -> [..., N, K]``: for holder ``i``, the mellowmax over owners ``j != i``.
+
+    ``out[..., i, k] = log( 1/(N-1) sum_{j != i} exp(x[..., i, j, k]) )``: the
+    ``tilde(theta)`` term of eq. ``eq_policy`` for the agent that acts, under its
+    own view only (an ``N x N`` masked log-sum-exp, ``N`` times cheaper than
+    :func:`mellowmax_others` followed by the diagonal).
+    """
+    n = x.shape[-2] if x.ndim >= 2 else 0
+    if n < 2 or x.ndim < 3 or x.shape[-3] != n:
+        raise ValueError(
+            f"own_mellowmax_others needs x of shape [..., N, N, K] with N >= 2; got {tuple(x.shape)}."
+        )
+    eye = torch.eye(n, dtype=torch.bool, device=x.device).unsqueeze(-1)
+    return torch.logsumexp(x.masked_fill(eye, float("-inf")), dim=-2) - math.log(n - 1)
+
+
+def own_coupled_logits(x: torch.Tensor) -> torch.Tensor:
+    """``z^i_i = x^i_i - mellowmax_{j != i} x^i_j`` (eq. ``eq_policy``), ``[..., N_h, N_o, K] -> [..., N, K]``.
+
+    The logits agent ``i`` acts with: its own view of itself, coupled through its
+    views of the others. Equals the diagonal of :func:`coupled_logits` (same value,
+    up to float rounding of the two log-sum-exp layouts).
+    """
+    others = own_mellowmax_others(x)  # checks the shape
+    return torch.diagonal(x, dim1=-3, dim2=-2).movedim(-1, -2) - others

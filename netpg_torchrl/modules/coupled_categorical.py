@@ -12,22 +12,15 @@ drops the mellowmax term, so ``z_i = x_i`` depends on ``theta_i`` only.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictParams
 from torch import nn
 
-from netpg_torchrl.functional.policy import mellowmax_others
+from netpg_torchrl.functional.policy import coupled_logits, own_coupled_logits
 from netpg_torchrl.modules.beliefs import _check_square, grad_to_diagonal, true_parameters
 
 __all__ = ["CoupledCategoricalHead", "sample_categorical"]
-
-
-def _diag_agents(x: torch.Tensor) -> torch.Tensor:
-    """``[..., N_h, N_o, K] -> [..., N, K]``: the entries with holder == owner."""
-    return torch.diagonal(x, dim1=-3, dim2=-2).movedim(-1, -2)
 
 
 class CoupledCategoricalHead(nn.Module):
@@ -40,7 +33,15 @@ class CoupledCategoricalHead(nn.Module):
         features: the feature map ``f`` (:class:`InventoryLinearFeatures` for the
             paper, :class:`MLPFeatures` for any network).
         coupled: ``False`` gives the paper's independent policies.
+
+    The coupling of eq. ``eq_policy`` is :func:`~netpg_torchrl.functional.policy.coupled_logits`
+    (every holder's view) and :func:`~netpg_torchrl.functional.policy.own_coupled_logits`
+    (the acting agent's own view).
     """
+
+    #: what :meth:`act` returns besides ``action`` and ``log_prob`` (the policy writes
+    #: each under ``(group, name)`` and declares it in its ``out_keys``)
+    extra_outputs: tuple[str, ...] = ("logits",)
 
     def __init__(self, copies: TensorDictBase, *, features: nn.Module, coupled: bool = True):
         super().__init__()
@@ -65,10 +66,7 @@ class CoupledCategoricalHead(nn.Module):
         if not self.coupled:
             return self.features(true_parameters(self.copies), obs, nr)
         x = self.features(self.copies, obs, nr)  # [*R, *L, N_h, N_o, K]
-        own = _diag_agents(x)
-        eye = torch.eye(self.n_agents, dtype=torch.bool, device=x.device).unsqueeze(-1)
-        others = torch.logsumexp(x.masked_fill(eye, float("-inf")), dim=-2)
-        return own - (others - math.log(self.n_agents - 1))
+        return own_coupled_logits(x)
 
     def holder_logits(self, obs: torch.Tensor) -> torch.Tensor:
         """``z^h_n`` for every holder ``h`` and agent ``n``: ``[*R, *L, N_h, N_n, K]``.
@@ -77,7 +75,7 @@ class CoupledCategoricalHead(nn.Module):
         copies): beliefs are inputs of holder ``h``'s estimate, not its variables.
         """
         x = self.features(grad_to_diagonal(self.copies), obs, len(self.replication_shape))
-        return x - mellowmax_others(x, dim=-2) if self.coupled else x
+        return coupled_logits(x, dim=-2) if self.coupled else x
 
     def holder_log_prob_sum(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """``sum_n log pi_n(a_n | s)`` as holder ``h`` computes it, ``[*R, *L, N_h]``.
@@ -93,6 +91,18 @@ class CoupledCategoricalHead(nn.Module):
         a = action.unsqueeze(-2).expand(*z.shape[:-1])
         return _gather_log_prob(z, a).sum(-1)
 
+    def act(
+        self, obs: torch.Tensor, generator: torch.Generator | None, deterministic: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Each agent's action from its own view; one uniform per agent from ``generator``.
+
+        Returns ``action`` and ``log_prob`` (``[*B, N]`` each) and the acting
+        ``logits`` ``z^i_i`` (``[*B, N, K]``); ``deterministic`` takes the mode.
+        """
+        logits = self.acting_logits(obs)
+        action = logits.argmax(-1) if deterministic else sample_categorical(logits, generator)
+        return {"logits": logits, "action": action, "log_prob": _gather_log_prob(logits, action)}
+
 
 def _gather_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     logp = torch.log_softmax(logits, dim=-1)
@@ -105,14 +115,3 @@ def sample_categorical(logits: torch.Tensor, generator: torch.Generator | None) 
     u = torch.rand(logits.shape[:-1], generator=generator, device=logits.device, dtype=logits.dtype)
     idx = (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1)
     return idx.clamp_max(logits.shape[-1] - 1)
-
-
-def _act_categorical(
-    head: CoupledCategoricalHead, obs: torch.Tensor, generator, deterministic: bool
-) -> dict[str, torch.Tensor]:
-    logits = head.acting_logits(obs)
-    action = logits.argmax(-1) if deterministic else sample_categorical(logits, generator)
-    return {"logits": logits, "action": action, "log_prob": _gather_log_prob(logits, action)}
-
-
-CoupledCategoricalHead.act = _act_categorical

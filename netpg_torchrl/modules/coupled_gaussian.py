@@ -19,8 +19,8 @@ Bounded actions (``low``/``high`` given) are squashed:
     log pi(a) = log N(u; mu, sigma) - sum_m log(s_m (1 - tanh(u_m)^2)),   u = atanh((a - c) / s).
 
 The correction does not depend on the parameters, so the score
-``grad log pi(a)`` is exactly the Gaussian score at ``u``: squashing keeps the
-estimator of eq. ``eq_def_sg`` unbiased. (``u`` is recovered from ``a`` in float64;
+``grad log pi(a)`` is exactly the Gaussian score at ``u``: squashing adds no bias
+to the estimator of eq. ``eq_def_sg``. (``u`` is recovered from ``a`` in float64;
 only an action within float32 rounding of a bound, i.e. ``|u| > ~8``, is clipped.)
 
 Two optional safeguards (off by default, both smooth in the parameters away
@@ -45,7 +45,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictParams
 from torch import nn
 
-from netpg_torchrl.functional.policy import mellowmax_others
+from netpg_torchrl.functional.policy import coupled_logits, own_coupled_logits
 from netpg_torchrl.modules.beliefs import _check_square, grad_to_diagonal, true_parameters
 
 __all__ = ["CoupledGaussianHead", "squash", "unsquash", "tanh_log_det_jacobian"]
@@ -86,7 +86,9 @@ class CoupledGaussianHead(nn.Module):
     """Gaussian (optionally tanh-squashed) policies of every agent from parameter copies.
 
     Same interface as :class:`~netpg_torchrl.modules.CoupledCategoricalHead`:
-    :meth:`act` for the collector, :meth:`holder_log_prob_sum` for the loss.
+    :meth:`act` for the collector, :meth:`holder_log_prob_sum` for the loss. The
+    mean's coupling is :func:`~netpg_torchrl.functional.policy.coupled_logits` /
+    :func:`~netpg_torchrl.functional.policy.own_coupled_logits`, per action dim.
 
     Args:
         copies: batch dims ``[*R, N, N]`` with entries ``"net"`` (the parameters of
@@ -101,6 +103,10 @@ class CoupledGaussianHead(nn.Module):
         loc_bound: soft bound ``c`` on the (pre-squash) mean, or ``None``.
         log_std_bounds: ``(lo, hi)`` clamp of ``log sigma``, or ``None``.
     """
+
+    #: what :meth:`act` returns besides ``action`` and ``log_prob`` (the policy writes
+    #: each under ``(group, name)`` and declares it in its ``out_keys``)
+    extra_outputs: tuple[str, ...] = ("loc", "scale")
 
     def __init__(
         self,
@@ -187,9 +193,7 @@ class CoupledGaussianHead(nn.Module):
             loc = self.features(own.get("net"), obs, nr)
             return self._bound(loc, self._lanes_view(own.get("log_std"), nl).expand_as(loc))
         x = self.features(self.copies.get("net"), obs, nr)  # [*R, *L, N_h, N_o, A]
-        eye = torch.eye(self.n_agents, dtype=torch.bool, device=x.device).unsqueeze(-1)
-        others = torch.logsumexp(x.masked_fill(eye, float("-inf")), dim=-2)
-        loc = _diag_agents(x) - (others - math.log(self.n_agents - 1))
+        loc = own_coupled_logits(x)
         log_std = _diag_agents(self._lanes_view(self.copies.get("log_std"), nl))
         return self._bound(loc, log_std.expand_as(loc))
 
@@ -201,7 +205,7 @@ class CoupledGaussianHead(nn.Module):
         nr, nl = len(self.replication_shape), self._n_lane_dims(obs)
         copies = grad_to_diagonal(self.copies)
         x = self.features(copies.get("net"), obs, nr)
-        loc = x - mellowmax_others(x, dim=-2) if self.coupled else x
+        loc = coupled_logits(x, dim=-2) if self.coupled else x
         return self._bound(loc, self._lanes_view(copies.get("log_std"), nl).expand_as(loc))
 
     def _log_prob(self, action: torch.Tensor, loc: torch.Tensor, log_std: torch.Tensor):

@@ -281,6 +281,10 @@ class EncodedActionHead(nn.Module):
         return self.head.coupled
 
     @property
+    def extra_outputs(self) -> tuple[str, ...]:
+        return self.head.extra_outputs
+
+    @property
     def n_agents(self) -> int:
         return self.head.n_agents
 

@@ -29,6 +29,10 @@ class CoupledPolicy(TensorDictModuleBase):
     ``("agents", "action_log_prob")`` ``[*B, N]``           ``log pi_i(a_i | s)`` under view ``i``
     ============================  ========================  =================================
 
+    ``out_keys`` lists exactly what :meth:`forward` writes: the action, its log-prob
+    and the head's ``extra_outputs`` (``logits`` for categorical heads, ``loc`` and
+    ``scale`` for Gaussian ones), each under ``(group, name)``.
+
     Sampling uses only ``generator`` (one uniform / normal per agent and step);
     under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it takes the mode.
 
@@ -36,6 +40,8 @@ class CoupledPolicy(TensorDictModuleBase):
         head: a :class:`CoupledCategoricalHead` or :class:`CoupledGaussianHead`.
         observation_key: the head's input (``("agents", "inventory")`` for the
             paper's policy, ``("agents", "observation")`` for MLP heads).
+        action_key: where the joint action is written.
+        group: the agent group of the extra outputs' keys.
         generator: the policy's random stream.
     """
 
@@ -55,13 +61,23 @@ class CoupledPolicy(TensorDictModuleBase):
         self.group = group
         self.generator = generator
         self.log_prob_key = _sibling(action_key, "action_log_prob")
-        self._extra_keys = {name: (group, name) for name in ("logits", "loc", "scale")}
+        self.extra_keys = {name: (group, name) for name in getattr(head, "extra_outputs", ())}
         self.in_keys = [observation_key]
-        self.out_keys = [action_key, self.log_prob_key]
+        self.out_keys = [action_key, self.log_prob_key, *self.extra_keys.values()]
 
     @property
     def copies(self) -> TensorDictBase:
         return self.head.copies
+
+    @property
+    def replication_shape(self) -> torch.Size:
+        """``[*R]``: the leading batch dims that index independent runs (the copies' ``[*R, N, N]``)."""
+        return self.head.replication_shape
+
+    @property
+    def replication_dims(self) -> int:
+        """``len(replication_shape)``: what :class:`~netpg_torchrl.objectives.NetPGLoss` sums over."""
+        return len(self.head.replication_shape)
 
     def _observation(self, tensordict: TensorDictBase) -> torch.Tensor:
         obs = tensordict.get(self.observation_key, None)
@@ -88,7 +104,14 @@ class CoupledPolicy(TensorDictModuleBase):
         tensordict.set(self.action_key, out.pop("action"))
         tensordict.set(self.log_prob_key, out.pop("log_prob"))
         for name, value in out.items():
-            tensordict.set(self._extra_keys[name], value)
+            key = self.extra_keys.get(name)
+            if key is None:
+                raise KeyError(
+                    f"{type(self.head).__name__}.act returned {name!r}, which the head does not "
+                    f"declare: add it to the head's extra_outputs (now {tuple(self.extra_keys)}) so "
+                    "CoupledPolicy can list it in out_keys."
+                )
+            tensordict.set(key, value)
         return tensordict
 
     def holder_log_prob_sum(self, tensordict: TensorDictBase) -> torch.Tensor:

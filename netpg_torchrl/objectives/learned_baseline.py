@@ -1,66 +1,77 @@
-"""A learned state-value baseline ``b_i(s)`` for envs that cannot be reset to a state.
+"""A learned state-value baseline ``b_i(s)``: the module that writes it and its regression loss.
 
 The advantage and TD estimators (eqs. ``eq_r_info_1``, ``eq_r_end_2``) need value
 rollouts from the saved state ``s_T1``, i.e. an env with reset-to-state. Without
 it, Lemma ``lem_pg_def`` still allows any baseline that does not depend on the
-joint action: ``hat R_i = hat Q_i(s_T1, a_T1) - b_i(s_T1)`` keeps eq. ``eq_gradient``
-unbiased because ``E[b_i(s) grad log Pi(a | s) | s] = b_i(s) grad 1 = 0``
-(eq. ``eq_baseline_0``).
+joint action: ``hat R_i = hat Q_i(s_T1, a_T1) - b_i(s_T1)`` leaves the estimate's
+mean unchanged because ``E[b_i(s) grad log Pi(a | s) | s] = b_i(s) grad 1 = 0``
+(eq. ``eq_baseline_0``). (The mean is ``nabla_i u_i`` when the beliefs are exact,
+Lemma ``lem_unb``; the baseline adds no bias either way.)
 
-:class:`LearnedBaseline` fits ``b_i`` by regression of ``hat Q_i`` on agent ``i``'s
-observation at ``T1``: since ``a_T1 ~ Pi(. | s_T1)`` and ``hat Q`` is unbiased for
-``Q`` (Lemma ``lem_q_unb``), ``E[hat Q_i | s_T1] = V_i(s_T1)``, so the regression
-target's conditional mean is the value function, the variance-minimising baseline
-among functions of the state (up to the score weighting).
+Two pieces, as in TorchRL's actor-critic losses:
 
-**Why the estimate stays unbiased.** ``b`` must not depend on this batch's
-``a_T1``. Used as the collector's ``postproc``, :meth:`LearnedBaseline.forward`
-first *writes* ``b(s_T1)`` with the parameters (and normalisation statistics)
-fitted on previous batches only, then fits on the batch. The value the loss
-subtracts was therefore fixed before the batch's actions were seen; the fit only
-affects later iterations. Replications stay independent: parameters, statistics
-and Adam's per-element state are separate per replication ``r`` (and agent ``i``),
-and the regression loss is a sum over replications.
+* :class:`LearnedBaseline`, the module: reads agent ``i``'s observation at ``T1`` and
+  writes ``(group, "baseline")`` ``= b_i(s_T1)``, detached;
+* :class:`LearnedBaselineLoss`, the ``loss_baseline`` term: the regression of ``b`` on
+  ``hat Q_i``. Since ``a_T1 ~ Pi(. | s_T1)`` and ``hat Q`` is unbiased for ``Q`` (Lemma
+  ``lem_q_unb``), ``E[hat Q_i | s_T1] = V_i(s_T1)``: the target's conditional mean is
+  the value function, the variance-minimising baseline among functions of the state
+  (up to the score weighting).
+
+**Why the baseline adds no bias: the order.** ``b`` must not depend on this batch's
+``a_T1``. :class:`~netpg_torchrl.trainers.NetPGTrainer` therefore (1) writes ``b(s_T1)``
+with the parameters and normalisation statistics fitted on *previous* batches,
+(2) computes the policy loss from it, and only then (3) fits ``b`` on the batch with
+its own optimizer (:func:`fit_baseline`): the fit only affects later iterations.
+Replications stay independent in their parameters, statistics and Adam's
+per-element state (per replication ``r`` and agent ``i``).
 
 Layout: parameters with batch ``[*R, N]`` (one MLP per replication and agent),
 observations ``[*R, *M, N, d]``, output ``(group, "baseline")`` ``[*R, *M, N, 1]``.
+
+*Deprecated:* a :class:`LearnedBaseline` used on its own as the collector's
+``postproc`` (netpg-torchrl 0.1) still fits itself there, with its own Adam, and says
+so with a ``FutureWarning``; give it to the trainer instead.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
-from tensordict.nn import TensorDictParams
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torch import nn
+from torchrl.objectives import LossModule
 
 from netpg_torchrl.modules.features import MLPFeatures
 from netpg_torchrl.modules.from_specs import _mlp, init_mlp_params
 
-__all__ = ["LearnedBaseline"]
+__all__ = ["LearnedBaseline", "LearnedBaselineLoss", "fit_baseline"]
 
 
-class LearnedBaseline(nn.Module):
-    """``b_i(s) = loc_i + scale_i * g_{phi_i}(obs_i)``, fitted to ``hat Q_i`` with its own Adam.
+class LearnedBaseline(TensorDictModuleBase):
+    """``b_i(s) = loc_i + scale_i * g_{phi_i}(obs_i)``; :meth:`forward` writes it, fitting nothing.
 
-    ``loc`` and ``scale`` are running statistics of the targets (an exponential
-    moving average over batches, per replication and agent) so that the network
-    regresses unit-scale residuals whatever the reward scale; like the network,
-    they are updated only *after* the batch's baseline value has been written.
+    ``loc`` and ``scale`` are running statistics of the regression targets (an
+    exponential moving average over batches, per replication and agent, see
+    :meth:`update_stats`) so that the network regresses unit-scale residuals
+    whatever the reward scale.
 
     Args:
         n_replications: ``R`` (an int) or the replication shape.
         n_agents: ``N``.
         obs_dim: per-agent observation size ``d``.
         observation_key: the observation saved at ``T1`` (the policy's input key).
-        group: where ``q_value`` is read and ``baseline`` written.
+        group: where ``q_value`` is read (by the loss) and ``baseline`` written.
         centralized: feed every agent the concatenation of all agents' observations
             (still a function of the state, so still a valid baseline).
         num_cells, activation: the per-agent MLP ``g``.
-        lr: Adam step size.
-        n_updates: Adam steps per batch.
+        lr: step size of the Adam that fits it (:meth:`make_optimizer`).
+        n_updates: Adam steps per batch (``0``: never fitted).
         stats_decay: EMA factor of ``loc`` / ``scale``.
         generator: source of the initial weights (default: seed 0). The output
             layer starts at zero, so ``b = loc = 0`` until the first fit.
@@ -95,7 +106,10 @@ class LearnedBaseline(nn.Module):
         self.group = group
         self.q_key = (group, "q_value")
         self.out_key = (group, "baseline")
+        self.in_keys = [observation_key]
+        self.out_keys = [self.out_key]
         self.centralized = bool(centralized)
+        self.lr = float(lr)
         self.n_updates = int(n_updates)
         self.stats_decay = float(stats_decay)
         n_in = obs_dim * n_agents if centralized else obs_dim
@@ -104,11 +118,16 @@ class LearnedBaseline(nn.Module):
         params = init_mlp_params(template, (*rep, n_agents), generator=g, last_layer_scale=0.0)
         self.params = TensorDictParams(params)
         self.net = MLPFeatures(template)
-        self.optimizer = torch.optim.Adam(self.params.parameters(), lr=lr)
         self.register_buffer("loc", torch.zeros(*rep, n_agents, 1))
         self.register_buffer("scale", torch.ones(*rep, n_agents, 1))
         self.register_buffer("n_fits", torch.zeros(rep, dtype=torch.int64))
         self.last_loss: torch.Tensor | None = None
+        self._fitted_by_loss = False  # set by LearnedBaselineLoss: forward then never fits
+        self._own_optimizer: torch.optim.Optimizer | None = None
+
+    def make_optimizer(self) -> torch.optim.Adam:
+        """A fresh Adam over the network's parameters with this baseline's ``lr``."""
+        return torch.optim.Adam(self.params.parameters(), lr=self.lr)
 
     def _inputs(self, obs: torch.Tensor) -> torch.Tensor:
         if not self.centralized:
@@ -133,41 +152,64 @@ class LearnedBaseline(nn.Module):
 
     @torch.no_grad()
     def annotate(self, batch: TensorDictBase) -> TensorDictBase:
-        """Writes ``(group, "baseline")`` with the current (not yet updated) baseline."""
+        """Writes ``(group, "baseline")`` with the current baseline (detached)."""
         batch.set(self.out_key, self.value(self._obs(batch)).detach())
         return batch
 
-    def fit(self, batch: TensorDictBase) -> torch.Tensor:
-        """Updates ``loc``/``scale`` and takes ``n_updates`` Adam steps on ``batch``.
+    def forward(self, batch: TensorDictBase) -> TensorDictBase:
+        """Writes ``(group, "baseline") = b(s_T1)`` (:meth:`annotate`); fits nothing.
 
-        Only ``valid`` samples count. Returns the regression loss before the steps
-        (detached): per run, the mean over samples and agents; summed over runs.
+        Deprecated path: a baseline that no :class:`LearnedBaselineLoss` owns, used
+        as the collector's ``postproc``, then also fits itself on the batch (the
+        0.1 behaviour, with its own Adam) and warns.
         """
-        rep, nr, n = self.replication_shape, len(self.replication_shape), self.n_agents
-        obs = self._obs(batch)
-        obs = obs.reshape(*rep, -1, *obs.shape[-2:])  # [*R, M, N, d]
-        q = batch.get(self.q_key).detach().reshape(*rep, -1, n, 1)
-        valid = batch.get("valid", None)
-        if valid is None:
-            w = torch.ones(*rep, q.shape[nr], 1, 1, dtype=q.dtype, device=q.device)
-        else:
-            w = valid.reshape(*rep, -1, 1, 1).to(q.dtype)
+        self.annotate(batch)
+        if not self._fitted_by_loss and self.n_updates > 0:
+            warnings.warn(
+                "LearnedBaseline fitting itself in forward() (as a collector postproc) is "
+                "deprecated and goes away in 0.3: let the trainer fit it, e.g. "
+                "NetPGTrainer(..., baseline_loss=LearnedBaselineLoss(baseline)) with the "
+                "collector's postproc=None, or in your own loop call baseline(batch), compute "
+                "the policy loss, then fit_baseline(LearnedBaselineLoss(baseline), optimizer, "
+                "batch).",
+                FutureWarning,
+                stacklevel=2,
+            )
+            self.fit(batch)
+        return batch
+
+    def fit(self, batch: TensorDictBase) -> torch.Tensor:
+        """Deprecated: fits on ``batch`` with an Adam of the module's own (see :func:`fit_baseline`)."""
+        if self._own_optimizer is None:
+            self._own_optimizer = self.make_optimizer()
+        return fit_baseline(_loss_of(self), self._own_optimizer, batch)
+
+    @property
+    def optimizer(self) -> torch.optim.Optimizer:
+        """The Adam of the deprecated self-fitting path (:meth:`fit`); trainers use their own."""
+        if self._own_optimizer is None:
+            self._own_optimizer = self.make_optimizer()
+        return self._own_optimizer
+
+    @torch.no_grad()
+    def update_stats(
+        self,
+        batch: TensorDictBase,
+        *,
+        q_key: NestedKey | None = None,
+        valid_key: NestedKey = "valid",
+    ) -> None:
+        """Moves ``loc`` / ``scale`` towards this batch's ``hat Q`` and counts the fit.
+
+        Called once per batch, before the regression steps of :func:`fit_baseline`.
+        Only ``valid`` samples count; runs without one keep their statistics.
+        """
+        rep, n = self.replication_shape, self.n_agents
+        q = _target(batch, q_key or self.q_key, rep, n)
+        w = _weights(batch, valid_key, rep, q)
         self._update_stats(q, w)
-        target = (q - self.loc.unsqueeze(nr)) / self.scale.unsqueeze(nr)
-        count = (w.sum(nr) * n).clamp_min(1.0)  # [*R, 1, 1]
-        first = torch.zeros(())
-        with torch.enable_grad():
-            for step in range(self.n_updates):
-                self.optimizer.zero_grad(set_to_none=True)
-                err = ((self.normalized_value(obs) - target).pow(2) * w).sum((nr, nr + 1))
-                loss = (err / count).sum()  # a sum over runs keeps their gradients separate
-                loss.backward()
-                self.optimizer.step()
-                if step == 0:
-                    first = loss.detach()
+        nr = len(rep)
         self.n_fits += (w.sum((nr, nr + 1, nr + 2)) > 0).to(torch.int64)
-        self.last_loss = first
-        return first
 
     @torch.no_grad()
     def _update_stats(self, q: torch.Tensor, w: torch.Tensor) -> None:
@@ -195,18 +237,162 @@ class LearnedBaseline(nn.Module):
         self.loc.copy_(loc)
         self.scale.copy_(scale)
 
-    def _obs(self, batch: TensorDictBase) -> torch.Tensor:
-        obs = batch.get(self.observation_key, None)
+    def _obs(self, batch: TensorDictBase, key: NestedKey | None = None) -> torch.Tensor:
+        key = self.observation_key if key is None else key
+        obs = batch.get(key, None)
         if obs is None:
             raise KeyError(
-                f"LearnedBaseline needs {self.observation_key!r} (the observation at T1) in the "
+                f"LearnedBaseline needs {key!r} (the observation at T1) in the "
                 f"batch; got {sorted(map(str, batch.keys(True, True)))}. Set observation_key=."
             )
         return obs
 
-    def forward(self, batch: TensorDictBase) -> TensorDictBase:
-        """Collector ``postproc``: :meth:`annotate` with the old baseline, then :meth:`fit`."""
-        self.annotate(batch)
-        if self.n_updates > 0:
-            self.fit(batch)
-        return batch
+
+class LearnedBaselineLoss(LossModule):
+    """``loss_baseline``: the regression of a :class:`LearnedBaseline` on ``hat Q_i``.
+
+    Per run, the mean over valid samples and agents of ``(g_phi(obs) - (hat Q - loc) /
+    scale)^2`` (the residual the network regresses, in the units of the running
+    statistics), summed over runs. The statistics are moved first, once per batch,
+    by :meth:`LearnedBaseline.update_stats`; :func:`fit_baseline` does both in the
+    right order. The trainer steps this term with its own optimizer *after* the
+    policy loss has been computed from the pre-fit baseline (see the module docstring).
+
+    Constructing it marks ``baseline`` as fitted by a loss: its ``forward`` then only
+    writes ``b`` (no deprecated self-fitting).
+
+    Args:
+        baseline: the :class:`LearnedBaseline` to fit.
+
+    Input keys (defaults from the baseline): ``observation``, ``q_value``, ``valid``
+    (optional). Output: ``loss_baseline`` (scalar).
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by :class:`LearnedBaselineLoss`.
+
+        Attributes:
+            observation: agent ``i``'s observation at ``T1``, ``[*R, *M, N, d]``.
+            q_value: the regression target ``hat Q_i(s_T1, a_T1)``, ``[*R, *M, N, 1]``.
+            valid: False where no state was reached at ``T1`` (left out of the fit).
+        """
+
+        observation: NestedKey = ("agents", "observation")
+        q_value: NestedKey = ("agents", "q_value")
+        valid: NestedKey = "valid"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, baseline: LearnedBaseline):
+        if not isinstance(baseline, LearnedBaseline):
+            raise TypeError(
+                f"LearnedBaselineLoss needs a LearnedBaseline; got {type(baseline).__name__}."
+            )
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        self.baseline = baseline
+        self.set_keys(observation=baseline.observation_key, q_value=baseline.q_key)
+        baseline._fitted_by_loss = True
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            k = self.tensor_keys
+            self._in_keys = [k.observation, k.q_value, k.valid]
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        if self._out_keys is None:
+            self._out_keys = ["loss_baseline"]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._in_keys = None
+
+    def update_stats(self, batch: TensorDictBase) -> None:
+        """:meth:`LearnedBaseline.update_stats` with this loss's keys."""
+        k = self.tensor_keys
+        self.baseline.update_stats(batch, q_key=k.q_value, valid_key=k.valid)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        bl, k = self.baseline, self.tensor_keys
+        rep, nr, n = bl.replication_shape, len(bl.replication_shape), bl.n_agents
+        obs = bl._obs(tensordict, k.observation)
+        obs = obs.reshape(*rep, -1, *obs.shape[-2:])  # [*R, M, N, d]
+        q = _target(tensordict, k.q_value, rep, n)
+        w = _weights(tensordict, k.valid, rep, q)
+        target = (q - bl.loc.unsqueeze(nr)) / bl.scale.unsqueeze(nr)
+        count = (w.sum(nr) * n).clamp_min(1.0)  # [*R, 1, 1]
+        err = ((bl.normalized_value(obs) - target).pow(2) * w).sum((nr, nr + 1))  # [*R, 1]
+        # Kept exactly as in netpg-torchrl 0.1 (same numbers): err is [*R, 1] and count
+        # [*R, 1, 1], so err / count broadcasts to [*R, *R, 1] and run j's term is
+        # divided by every run's count (sum_i err_j / count_i) rather than its own.
+        # Adam makes the step almost insensitive to that factor; see the changelog note.
+        loss = (err / count).sum()
+        return TensorDict({"loss_baseline": loss}, batch_size=[])
+
+
+def fit_baseline(
+    loss: LearnedBaselineLoss, optimizer: torch.optim.Optimizer, batch: TensorDictBase
+) -> torch.Tensor:
+    """Fits ``loss.baseline`` on ``batch``: the statistics, then ``n_updates`` optimizer steps.
+
+    Call it only after ``b`` of this batch has been written and used (``b`` adds no
+    bias because it never sees the batch it is subtracted from). Does
+    nothing when ``n_updates == 0``. Returns ``loss_baseline`` before the steps
+    (detached; also stored as ``baseline.last_loss``).
+    """
+    bl = loss.baseline
+    first = torch.zeros(())
+    if bl.n_updates == 0:
+        return first
+    loss.update_stats(batch)
+    with torch.enable_grad():
+        for step in range(bl.n_updates):
+            optimizer.zero_grad(set_to_none=True)
+            value = loss(batch)["loss_baseline"]
+            value.backward()
+            optimizer.step()
+            if step == 0:
+                first = value.detach()
+    bl.last_loss = first
+    return first
+
+
+def _loss_of(baseline: LearnedBaseline) -> LearnedBaselineLoss:
+    """A loss on ``baseline`` that leaves its deprecated self-fitting switched on."""
+    owned = baseline._fitted_by_loss
+    loss = LearnedBaselineLoss(baseline)
+    baseline._fitted_by_loss = owned
+    return loss
+
+
+def _target(batch: TensorDictBase, key: NestedKey, rep: torch.Size, n: int) -> torch.Tensor:
+    q = batch.get(key, None)
+    if q is None:
+        raise KeyError(
+            f"the learned baseline regresses on {key!r} (hat Q at T1), which the batch lacks; got "
+            f"{sorted(map(str, batch.keys(True, True)))}. Collect with TwoHorizonCollector."
+        )
+    return q.detach().reshape(*rep, -1, n, 1)  # [*R, M, N, 1]
+
+
+def _weights(
+    batch: TensorDictBase, key: NestedKey, rep: torch.Size, q: torch.Tensor
+) -> torch.Tensor:
+    valid = batch.get(key, None)
+    if valid is None:
+        return torch.ones(*rep, q.shape[len(rep)], 1, 1, dtype=q.dtype, device=q.device)
+    return valid.reshape(*rep, -1, 1, 1).to(q.dtype)  # [*R, M, 1, 1]

@@ -4,65 +4,88 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
+from torchrl.objectives.utils import _reduce
 
 from netpg_torchrl.collectors.horizons import check_gamma
 from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
-from netpg_torchrl.functional.returns import estimate_return
+from netpg_torchrl.functional.returns import estimate_return, gradient_scale
 
 __all__ = ["NetPGLoss", "estimate_return"]
 
+Reduction = Literal["sum", "mean", "none"]
+_REDUCTIONS = ("sum", "mean", "none")
+
 
 class NetPGLoss(LossModule):
-    """Networked policy gradient surrogate (eq. ``eq_def_sg``), one term per holder.
+    """Networked policy gradient surrogate (eq. ``eq_def_sg``), one term per run and holder.
 
-    For every replication and holder ``i``, the surrogate is
+    For every replication ``r`` and holder ``i``, the surrogate is
 
-        L_i = - c * stopgrad(hat R_i) * sum_n log pi_n(a_{n,T1} | s_T1; hat(theta)^i)
+        L_{r,i} = - c * stopgrad(hat R_i) * sum_n log pi_n(a_{n,T1} | s_T1; hat(theta)^i)
 
     where ``pi_n`` is evaluated with holder ``i``'s copies and gradients reach only
-    ``theta_i`` (the diagonal of the copies), so ``-dL_i/dtheta_i`` is
-    ``hat(nabla)_i u_i``. ``loss_netpg`` is the *sum* over replications and holders:
-    replications are independent runs and the copies of replication ``r`` only
-    enter term ``r``, so one backward pass yields every run's own gradient (a mean
-    would scale each run's step by ``1/R``).
+    ``theta_i`` (the diagonal of the copies), so ``-dL_{r,i}/dtheta_i`` is run ``r``'s
+    ``hat(nabla)_i u_i``.
 
-    ``c = 1/(1 - gamma)`` by default (``unbiased_scale=True``). The paper's
-    eq. ``eq_def_sg`` omits it, but its Lemma ``lem_unb`` shows
+    **Reduction.** ``reduction="sum"`` (the default) returns ``loss_netpg = sum_{r,i}
+    L_{r,i}``, and that sum is the right one: replications are independent runs, the
+    copies of run ``r`` enter only the terms ``L_{r,.}``, and holder ``i``'s
+    parameters only ``L_{.,i}`` through the diagonal, so one backward pass puts on
+    every ``theta_i`` of every run exactly its own ``hat(nabla)_i u_i``, and an SGD step
+    of size ``alpha_t`` on it is eq. ``eq_pg`` for every run at once. ``"mean"`` divides
+    that by ``R * N`` (``R`` runs, ``N`` holders): every run's step would shrink by a
+    factor that depends on how many *other* runs share the batch. ``"none"`` returns
+    the terms ``L_{r,i}``, ``[*R, N]``.
+
+    **Scale.** ``c = 1/(1 - gamma)`` by default (``unbiased_scale=True``; the buffer
+    ``scale``, see :func:`~netpg_torchrl.functional.returns.gradient_scale`). The
+    paper's eq. ``eq_def_sg`` omits it, but its Lemma ``lem_unb`` shows
     ``E[hat R sum_n grad log pi] = (1 - gamma) grad u`` because ``s_T1`` is drawn from
-    the normalised discounted occupancy; multiplying by ``1/(1-gamma)`` is the
-    reading under which ``hat(nabla)_i u_i`` is an unbiased estimate of
-    ``nabla_i u_i`` (eq. ``eq_gradient``). Set ``unbiased_scale=False`` for the
-    literal eq. ``eq_def_sg`` (equivalent to step sizes ``(1-gamma) alpha_t``).
+    the normalised discounted occupancy. With ``c = 1/(1-gamma)``, ``hat(nabla)_i u_i``
+    is an unbiased estimate of ``nabla_i u_i`` (eq. ``eq_gradient``) *when the beliefs
+    are exact* (``hat(theta)^i = theta``, the lemma's assumption); with inexact
+    beliefs holder ``i`` differentiates the policy it believes in, and the estimate is
+    biased. ``unbiased_scale=False`` gives the literal eq. ``eq_def_sg`` (equivalent to
+    step sizes ``(1-gamma) alpha_t``).
 
     Args:
-        policy: a :class:`~netpg_torchrl.modules.CoupledPolicy`.
+        policy: a :class:`~netpg_torchrl.modules.CoupledPolicy` (anything with
+            ``holder_log_prob_sum(td) -> [*R, *M, N]`` and ``in_keys``).
         estimator: ``"q"``, ``"advantage"`` or ``"td"``.
         gamma: discount factor in ``(0, 1)``.
+        unbiased_scale: ``c = 1/(1-gamma)`` (``True``) or ``1``.
         subtract_baseline: also subtract ``stopgrad(b_i(s_T1))`` read from the
             ``baseline`` key (``[*R, N, 1]``), e.g. written by
-            :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline`. Lemma ``lem_pg_def``
-            allows any action-independent ``b_i``; the caller must make sure ``b``
-            was computed without this batch's ``a_T1`` (the learned baseline is
-            evaluated before it is fitted on the batch).
+            :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline`. Lemma
+            ``lem_pg_def`` allows any ``b_i`` that does not depend on the joint action;
+            the caller must make sure ``b`` was computed without this batch's ``a_T1``
+            (the trainer evaluates the learned baseline before fitting it on the batch).
         group: the agent group of the input keys (``"agents"`` by default; e.g.
             ``"agent"`` for PettingZoo's ``agent_0..`` names). Shortcut for
             ``set_keys`` on every ``("agents", ...)`` key.
+        reduction: ``"sum"`` (default), ``"mean"`` or ``"none"``, see above.
+        replication_dims: how many leading batch dims of the input index runs
+            (``len(R)``). Default: what the policy declares (``policy.replication_dims``,
+            i.e. the copies' ``[*R, N, N]``); for a policy that declares none, every
+            batch dim of the input is a run.
 
     Several samples per run: when the input has batch ``[*R, *M]`` with extra dims
-    ``M`` after the policy's replication dims ``R`` (env batch ``[*R, *M, L]``), the
-    ``M`` independent two-horizon samples of a run are *averaged*: the run's
-    gradient is the mean of ``|M|`` unbiased estimates, and the diagnostics are
-    averaged over ``M`` too. With batch ``[*R]`` nothing changes.
+    ``M`` after the replication dims ``R`` (env batch ``[*R, *M, L]``), the ``M``
+    independent two-horizon samples of a run are *averaged*: the run's gradient is
+    the mean of ``|M|`` estimates, and the diagnostics are averaged over ``M`` too.
+    With batch ``[*R]`` nothing changes.
 
-    Input keys (``_AcceptedKeys``; see :class:`~netpg_torchrl.collectors.TwoHorizonCollector`)
-    and output entries: ``loss_netpg`` (scalar) and detached diagnostics
-    ``reward_estimate`` ``[*R]`` (mean over agents of ``hat Q``) and ``return_estimate``
-    ``[*R]`` (mean ``hat R``).
+    Input keys: :attr:`in_keys` (the policy's inputs and the ``_AcceptedKeys`` this
+    estimator reads; see :class:`~netpg_torchrl.collectors.TwoHorizonCollector`).
+    Output entries (:attr:`out_keys`): ``loss_netpg`` (scalar, or ``[*R, N]`` with
+    ``reduction="none"``) and the detached diagnostics ``reward_estimate`` ``[*R]``
+    (mean over agents of ``hat Q``) and ``return_estimate`` ``[*R]`` (mean ``hat R``).
     """
 
     @dataclass
@@ -99,15 +122,40 @@ class NetPGLoss(LossModule):
         unbiased_scale: bool = True,
         subtract_baseline: bool = False,
         group: str | None = None,
+        reduction: Reduction | None = None,
+        replication_dims: int | None = None,
     ):
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
+        reduction = "sum" if reduction is None else reduction
+        if reduction not in _REDUCTIONS:
+            raise ValueError(
+                f"reduction={reduction!r} is not one of {_REDUCTIONS}; 'sum' (the default) gives "
+                "every run its own gradient."
+            )
+        if replication_dims is None:
+            replication_dims = getattr(policy, "replication_dims", None)
+        if replication_dims is not None and (
+            not isinstance(replication_dims, int) or replication_dims < 0
+        ):
+            raise ValueError(
+                f"replication_dims={replication_dims!r} must be an int >= 0 (the number of "
+                "leading batch dims that index runs) or None (ask the policy)."
+            )
+        self._in_keys = None
+        self._out_keys = None
         super().__init__()
         self.policy = policy
         self.estimator = estimator
         self.gamma = check_gamma(gamma)
-        self.scale = 1.0 / (1.0 - self.gamma) if unbiased_scale else 1.0
+        # float64, so that c * hat R rounds as the Python float it replaces did
+        # (a 0-dim tensor is cast to hat R's dtype inside the product).
+        self.register_buffer(
+            "scale", torch.tensor(gradient_scale(self.gamma, unbiased_scale), dtype=torch.float64)
+        )
         self.subtract_baseline = bool(subtract_baseline)
+        self.reduction = reduction
+        self.replication_dims = None if replication_dims is None else int(replication_dims)
         if group is not None:
             defaults = self._AcceptedKeys()
             self.set_keys(
@@ -118,11 +166,53 @@ class NetPGLoss(LossModule):
                 }
             )
 
+    def _set_in_keys(self) -> None:
+        keys = self.tensor_keys
+        needed = {
+            "q": [keys.q_value],
+            "advantage": [keys.q_value, keys.value],
+            "td": [keys.q_value, keys.value, keys.reward_T1, keys.next_value],
+        }[self.estimator]
+        if self.subtract_baseline:
+            needed.append(keys.baseline)
+        policy_keys = list(getattr(self.policy, "in_keys", []))
+        self._in_keys = list(dict.fromkeys([*policy_keys, keys.action, *needed, keys.valid]))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys :meth:`forward` reads (``valid`` is optional)."""
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        """The entries of :meth:`forward`'s output."""
+        if self._out_keys is None:
+            self._out_keys = ["loss_netpg", "reward_estimate", "return_estimate"]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
+        # no value estimator: the collector's rollouts are the estimates; refresh in_keys
+        self._in_keys = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = self.tensor_keys
+        n_rep = tensordict.batch_dims if self.replication_dims is None else self.replication_dims
+        if n_rep > tensordict.batch_dims:
+            raise ValueError(
+                f"NetPGLoss has replication_dims={n_rep}, but its input has batch "
+                f"{tuple(tensordict.batch_size)}: feed it the collector's [*R(, *M)] batch, or "
+                "set replication_dims= to the number of leading run dims."
+            )
         if getattr(self.policy, "action_key", keys.action) != keys.action:
             tensordict = tensordict.clone(False)
             tensordict.set(self.policy.action_key, tensordict.get(keys.action))
@@ -137,20 +227,25 @@ class NetPGLoss(LossModule):
         if self.subtract_baseline:
             r_hat = r_hat - _get(tensordict, keys.baseline).detach()
         r_hat = r_hat.squeeze(-1) if r_hat.ndim > 1 and r_hat.shape[-1] == 1 else r_hat
-        score = self.policy.holder_log_prob_sum(tensordict)  # [*R, N_h]
+        score = self.policy.holder_log_prob_sum(tensordict)  # [*R, *M, N_h]
         valid = tensordict.get(keys.valid, None)
         weight = self.scale * r_hat
         if valid is not None:
             weight = weight * valid.unsqueeze(-1).to(weight.dtype)
-        loss = -(weight * score).sum()
+        terms = weight * score  # -L of every run, sample and holder: [*R, *M, N_h]
         q = _get(tensordict, keys.q_value).detach()
         q = q.squeeze(-1) if q.ndim > 1 and q.shape[-1] == 1 else q
         reward_estimate, return_estimate = q.mean(-1), r_hat.mean(-1)
-        copies = getattr(self.policy, "copies", None)
-        n_rep = copies.batch_dims - 2 if copies is not None else tensordict.batch_dims
         sample_dims = tuple(range(n_rep, tensordict.batch_dims))
-        if sample_dims:  # several samples per run: average them (see the class docstring)
-            loss = loss / math.prod(tensordict.batch_size[n_rep:])
+        if self.reduction == "none":
+            loss = -(terms.mean(sample_dims) if sample_dims else terms)  # [*R, N_h]
+        elif self.reduction == "mean":
+            loss = -_reduce(terms, "mean")  # the mean over samples is part of it
+        else:
+            loss = -_reduce(terms, "sum")
+            if sample_dims:  # several samples per run: average them (see the class docstring)
+                loss = loss / math.prod(tensordict.batch_size[n_rep:])
+        if sample_dims:
             reward_estimate = reward_estimate.mean(sample_dims)
             return_estimate = return_estimate.mean(sample_dims)
         return TensorDict(

@@ -13,8 +13,10 @@ so the same factory serves training and evaluation):
 2. the coupled policy from the env's specs (:func:`~netpg_torchrl.modules.make_coupled_policy`);
 3. the two-horizon collector, :class:`~netpg_torchrl.objectives.NetPGLoss` and, for
    envs that cannot be reset to a state, a
-   :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline`;
-4. the consensus transform and :class:`~netpg_torchrl.trainers.NetPGTrainer`.
+   :class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaseline` with its
+   ``loss_baseline`` term (:class:`~netpg_torchrl.objectives.learned_baseline.LearnedBaselineLoss`);
+4. the consensus transform and :class:`~netpg_torchrl.trainers.NetPGTrainer`, which
+   writes ``b(s_T1)``, steps the policy, then fits ``b`` on the batch.
 
 Estimators (``estimator=``):
 
@@ -46,7 +48,7 @@ from netpg_torchrl.envs.batching import (
 from netpg_torchrl.evaluation.runs import RunsValue, evaluate_runs
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
-from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
+from netpg_torchrl.objectives.learned_baseline import LearnedBaseline, LearnedBaselineLoss
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
 from netpg_torchrl.trainers.newsvendor import seed_streams
@@ -78,8 +80,8 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
         return "learned_baseline", (
             f"{name} cannot be reset to a saved state (no value rollouts from s_T1 for the "
             "advantage/TD estimators); using hat Q - b(s_T1) with a learned state-value "
-            "baseline: unbiased by Lemma lem_pg_def (b is evaluated before it is fitted on the "
-            "batch) and lower-variance than plain 'q' once b tracks V"
+            "baseline: it adds no bias by Lemma lem_pg_def (b is evaluated before it is fitted "
+            "on the batch) and has lower variance than plain 'q' once b tracks V"
         )
     if estimator not in DROPIN_ESTIMATORS:
         raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
@@ -151,15 +153,15 @@ def make_dropin_netpg(
         baseline_kwargs: forwarded to :class:`LearnedBaseline` (``lr``, ``num_cells``, ...).
         baseline_warmup: batches collected only to fit the learned baseline before
             training (no policy step), so that the first updates already subtract
-            the return's mean instead of ``b = 0``. Data from earlier batches, so the
-            estimator stays unbiased; each costs one iteration's env steps.
+            the return's mean instead of ``b = 0``. Data from earlier batches, so ``b``
+            adds no bias; each costs one iteration's env steps.
         verbose: print the estimator choice.
 
     Returns:
         a :class:`NetPGTrainer`; ``trainer.collector.env`` is the batched env,
-        ``trainer.policy`` the coupled policy, ``trainer.collector.postproc`` the
-        learned baseline (or ``None``), and ``trainer.estimator`` / ``.estimator_reason``
-        record the choice.
+        ``trainer.policy`` the coupled policy, ``trainer.baseline`` the learned
+        baseline (or ``None``; ``trainer.baseline_loss`` / ``.baseline_optimizer`` fit
+        it), and ``trainer.estimator`` / ``.estimator_reason`` record the choice.
     """
     if n_replications < 1 or samples_per_run < 1:
         raise ValueError(
@@ -192,7 +194,7 @@ def make_dropin_netpg(
         generator=streams["actions"],
         **(policy_kwargs or {}),
     )
-    baseline = None
+    baseline = baseline_loss = None
     if chosen == "learned_baseline":
         obs_spec = env.observation_spec[policy.observation_key]
         baseline = LearnedBaseline(
@@ -204,6 +206,7 @@ def make_dropin_netpg(
             generator=streams["baseline"],
             **(baseline_kwargs or {}),
         )
+        baseline_loss = LearnedBaselineLoss(baseline)
     collector = TwoHorizonCollector(
         env,
         policy,
@@ -212,7 +215,6 @@ def make_dropin_netpg(
         generator=streams["horizons"],
         group=group,
         reward_key=_reward_key(env, group),
-        postproc=baseline,
     )
     loss = NetPGLoss(
         policy,
@@ -227,14 +229,18 @@ def make_dropin_netpg(
         graph = graph_from_name(topology, policy.head.n_agents, period=period)
         consensus = ConsensusTransform(graph, weights=weights)
     trainer = NetPGTrainer(
-        collector=collector, loss=loss, consensus=consensus, alpha0=alpha0, beta=beta
+        collector=collector,
+        loss=loss,
+        consensus=consensus,
+        alpha0=alpha0,
+        beta=beta,
+        baseline_loss=baseline_loss,
     )
     trainer.estimator = chosen
     trainer.estimator_reason = reason
-    trainer.baseline = baseline
     if baseline is not None:
         for _ in range(int(baseline_warmup)):
-            collector.collect()  # the postproc fits b; no policy update
+            trainer.fit_baseline(collector.collect())  # fits b only; no policy update
     return trainer
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -11,6 +12,11 @@ from tensordict import TensorDict, TensorDictBase
 
 from netpg_torchrl.functional.metrics import METRICS, mean_holder_norm
 from netpg_torchrl.modules.beliefs import _diag
+from netpg_torchrl.objectives.learned_baseline import (
+    LearnedBaseline,
+    LearnedBaselineLoss,
+    fit_baseline,
+)
 from netpg_torchrl.objectives.schedules import PolynomialDecay
 from netpg_torchrl.transforms.belief_error import belief_error
 
@@ -37,38 +43,31 @@ def holder_gradient_norm(copies: TensorDictBase) -> torch.Tensor:
     return holder_gradient_sq_norm(copies).sqrt()
 
 
-def _module_state(module) -> dict[str, Any] | None:
-    """State of a stateful collector ``postproc`` (e.g. a learned baseline and its optimizer)."""
-    if not isinstance(module, torch.nn.Module):
+def _baseline_state(loss, optimizer) -> dict[str, Any] | None:
+    """The learned baseline's module state (parameters, statistics) and its optimizer's."""
+    if loss is None:
         return None
-    out = {"module": {k: v.detach().clone() for k, v in module.state_dict().items()}}
-    opt = getattr(module, "optimizer", None)
-    if isinstance(opt, torch.optim.Optimizer):
-        out["optimizer"] = copy.deepcopy(opt.state_dict())
-    return out
-
-
-def _load_module_state(module, state: Mapping[str, Any] | None) -> None:
-    if state is None or not isinstance(module, torch.nn.Module):
-        if (state is None) != (not isinstance(module, torch.nn.Module)):
-            raise ValueError(
-                "trainer state and trainer disagree on the collector's postproc module."
-            )
-        return
-    module.load_state_dict(state["module"])
-    opt = getattr(module, "optimizer", None)
-    if "optimizer" in state and isinstance(opt, torch.optim.Optimizer):
-        opt.load_state_dict(state["optimizer"])
+    module = loss.baseline
+    return {
+        "module": {k: v.detach().clone() for k, v in module.state_dict().items()},
+        "optimizer": copy.deepcopy(optimizer.state_dict()),
+    }
 
 
 class NetPGTrainer:
-    """collect -> loss -> step -> consensus, vectorised over replications.
+    """collect -> (baseline) -> loss -> step -> (fit baseline) -> consensus, vectorised over runs.
 
     One :meth:`step` is one iteration ``t`` of Algorithm ``alg_DFP``: every agent
     estimates its gradient with the two-horizon collector (acting and scoring with
     its own beliefs), takes the step ``theta_i <- theta_i + alpha_t hat(nabla)_i u_i``
     (eq. ``eq_pg``; implemented as SGD on ``loss_netpg = -surrogate``), then the
     copies are mixed by consensus (eq. ``eq_local_update``) over ``G_t``.
+
+    With a learned baseline (``baseline_loss``), the step first writes
+    ``b(s_T1)`` with the baseline as fitted on earlier batches, computes the policy
+    loss from it, and only after the policy step fits the baseline on this batch
+    (``loss_baseline``, its own optimizer): ``b`` never sees the actions it is
+    subtracted from, which keeps it out of the estimate's mean (Lemma ``lem_pg_def``).
 
     Args:
         collector: a :class:`~netpg_torchrl.collectors.TwoHorizonCollector`.
@@ -81,6 +80,14 @@ class NetPGTrainer:
             :meth:`step`, after consensus (the copies still hold this iteration's
             ``.grad``); e.g. :class:`~netpg_torchrl.runs.guards.FiniteGuard`,
             which raises on NaN/inf. Also settable as the attribute ``guard``.
+        baseline_loss: a :class:`~netpg_torchrl.objectives.LearnedBaselineLoss` when
+            ``loss`` subtracts a learned baseline (``subtract_baseline=True``), else ``None``.
+        baseline_optimizer: the optimizer of ``loss_baseline`` (default: the baseline's
+            :meth:`~netpg_torchrl.objectives.LearnedBaseline.make_optimizer`, Adam).
+
+    A collector whose ``postproc`` is a :class:`~netpg_torchrl.objectives.LearnedBaseline`
+    (the 0.1 recipe, where it fitted itself inside ``collect()``) is taken over with a
+    ``FutureWarning``: the trainer fits it as above, same numbers.
     """
 
     def __init__(
@@ -92,9 +99,28 @@ class NetPGTrainer:
         alpha0: float,
         beta: float = 0.5,
         guard: Callable[[NetPGTrainer, TensorDict], None] | None = None,
+        baseline_loss: LearnedBaselineLoss | None = None,
+        baseline_optimizer: torch.optim.Optimizer | None = None,
     ):
         if not alpha0 > 0:
             raise ValueError(f"alpha0={alpha0} must be positive.")
+        postproc = getattr(collector, "postproc", None)
+        if baseline_loss is None and isinstance(postproc, LearnedBaseline):
+            warnings.warn(
+                "the collector's postproc is a LearnedBaseline, which used to fit itself inside "
+                "collect(); NetPGTrainer now fits it after the policy loss (same numbers). Pass "
+                "NetPGTrainer(..., baseline_loss=LearnedBaselineLoss(baseline)) and build the "
+                "collector with postproc=None; this takeover goes away in 0.3.",
+                FutureWarning,
+                stacklevel=2,
+            )
+            baseline_loss = LearnedBaselineLoss(postproc)
+        if baseline_loss is None and baseline_optimizer is not None:
+            raise ValueError("baseline_optimizer= needs baseline_loss= (the term it steps).")
+        if baseline_loss is not None and not isinstance(baseline_loss, LearnedBaselineLoss):
+            raise TypeError(
+                f"baseline_loss must be a LearnedBaselineLoss; got {type(baseline_loss).__name__}."
+            )
         self.collector = collector
         self.loss = loss
         self.consensus = consensus
@@ -103,10 +129,29 @@ class NetPGTrainer:
         self.scheduler = PolynomialDecay(self.optimizer, beta=beta)
         self.iteration = 0
         self.guard = guard
+        self.baseline_loss = baseline_loss
+        self.baseline_optimizer = None
+        if baseline_loss is not None:
+            self.baseline_optimizer = baseline_optimizer or baseline_loss.baseline.make_optimizer()
 
     @property
     def policy(self):
         return self.loss.policy
+
+    @property
+    def baseline(self) -> LearnedBaseline | None:
+        """The learned baseline module (``None`` without one)."""
+        return None if self.baseline_loss is None else self.baseline_loss.baseline
+
+    def fit_baseline(self, batch: TensorDictBase) -> torch.Tensor | None:
+        """Fits the learned baseline on ``batch`` (``loss_baseline`` before the fit, or ``None``).
+
+        :meth:`step` calls it after the policy loss; also usable for warm-up batches
+        that train only the baseline.
+        """
+        if self.baseline_loss is None:
+            return None
+        return fit_baseline(self.baseline_loss, self.baseline_optimizer, batch)
 
     def generators(self) -> dict[str, torch.Generator]:
         """The random streams that still run after construction, by name.
@@ -127,10 +172,10 @@ class NetPGTrainer:
 
         The parameter copies (true parameters and beliefs), optimizer and scheduler
         state, the iteration count (which is also the consensus step), the
-        consensus buffers, the states of all :meth:`generators`, and a stateful
-        collector ``postproc`` module (a learned baseline and its optimizer): a trainer built
-        with the same arguments and given this via :meth:`load_state_dict` continues
-        bit-identically. Loadable with ``torch.load(..., weights_only=True)``.
+        consensus buffers, the states of all :meth:`generators`, and the learned
+        baseline with its optimizer (``"baseline"``, ``None`` without one): a trainer
+        built with the same arguments and given this via :meth:`load_state_dict`
+        continues bit-identically. Loadable with ``torch.load(..., weights_only=True)``.
         """
         return {
             "iteration": self.iteration,
@@ -139,11 +184,15 @@ class NetPGTrainer:
             "scheduler": copy.deepcopy(self.scheduler.state_dict()),
             "consensus": None if self.consensus is None else dict(self.consensus.state_dict()),
             "rng": {k: g.get_state() for k, g in self.generators().items()},
-            "postproc": _module_state(getattr(self.collector, "postproc", None)),
+            "baseline": _baseline_state(self.baseline_loss, self.baseline_optimizer),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        """Restore a :meth:`state_dict` in place (the optimizer keeps its parameters)."""
+        """Restore a :meth:`state_dict` in place (the optimizer keeps its parameters).
+
+        Also reads states saved before the learned baseline moved into the trainer
+        (key ``"postproc"``, same content).
+        """
         need = ("iteration", "copies", "optimizer", "scheduler", "consensus", "rng")
         missing = [k for k in need if k not in state]
         if missing:
@@ -166,6 +215,14 @@ class NetPGTrainer:
             raise ValueError(
                 "trainer state and trainer disagree on consensus (coupled vs independent policy)."
             )
+        saved_baseline = state.get("baseline", state.get("postproc"))
+        if (saved_baseline is None) != (self.baseline_loss is None):
+            raise ValueError(
+                "trainer state and trainer disagree on the learned baseline: the state "
+                f"{'has none' if saved_baseline is None else 'has one'}, this trainer "
+                f"{'has none' if self.baseline_loss is None else 'has one'} (estimator "
+                "'learned_baseline' or not)."
+            )
         gens = self.generators()
         if set(state["rng"]) != set(gens):
             raise ValueError(
@@ -181,12 +238,17 @@ class NetPGTrainer:
             self.consensus.load_state_dict(state["consensus"])
         for k, g in gens.items():
             g.set_state(state["rng"][k])
-        _load_module_state(getattr(self.collector, "postproc", None), state.get("postproc"))
+        if saved_baseline is not None:
+            self.baseline.load_state_dict(saved_baseline["module"])
+            self.baseline_optimizer.load_state_dict(saved_baseline["optimizer"])
         self.iteration = int(state["iteration"])
 
     def step(self) -> TensorDict:
         """Runs one iteration and returns its metrics (batch ``[*R]``)."""
         batch = self.collector.collect()
+        baseline = self.baseline
+        if baseline is not None and getattr(self.collector, "postproc", None) is not baseline:
+            batch = baseline(batch)  # b(s_T1) as fitted on earlier batches only
         self.optimizer.zero_grad(set_to_none=True)
         out = self.loss(batch)
         out["loss_netpg"].backward()
@@ -194,6 +256,7 @@ class NetPGTrainer:
         alpha = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()
+        self.fit_baseline(batch)  # after the policy loss: b(s_T1) above was fixed before it
         if self.consensus is not None:
             self.consensus.mix_(self.copies, step=self.iteration)
         self.iteration += 1
