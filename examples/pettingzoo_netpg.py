@@ -116,18 +116,57 @@ def run(name: str, args) -> None:
     print(f"training: {iterations} iterations in {train_s:.0f}s")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--env", default="newsvendor", choices=["all", *DEFAULTS])
-    p.add_argument("--horizon", type=int, default=None, help="episode length (default: per env)")
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every flag's default (a ``None`` one is in its help)."""
+
+    def _get_help_string(self, action):
+        return action.help if action.default is None else super()._get_help_string(action)
+
+
+def _per_env(key: str) -> str:
+    """``default: newsvendor 25, simple_spread 15`` for a per-env setting."""
+    return "default: " + ", ".join(f"{name} {cfg[key]}" for name, cfg in DEFAULTS.items())
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
+    p.add_argument(
+        "--env", default="newsvendor", choices=["all", *DEFAULTS], help="which env ('all': both)"
+    )
+    p.add_argument(
+        "--horizon", type=int, default=None, help=f"episode length ({_per_env('horizon')})"
+    )
     p.add_argument("--replications", type=int, default=4, help="independent runs R")
-    p.add_argument("--samples", type=int, default=None, help="two-horizon samples M per run")
-    p.add_argument("--iterations", type=int, default=None, help="default: per env")
-    p.add_argument("--alpha0", type=float, default=None, help="default: per env")
-    p.add_argument("--gamma", type=float, default=None, help="default: per env")
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help=f"two-horizon samples M per run and iteration ({_per_env('samples')})",
+    )
+    p.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help=f"training iterations ({_per_env('iterations')})",
+    )
+    p.add_argument(
+        "--alpha0",
+        type=float,
+        default=None,
+        help=f"initial step size, alpha_t = alpha0 / t^0.5 ({_per_env('alpha0')})",
+    )
+    p.add_argument(
+        "--gamma", type=float, default=None, help=f"discount factor ({_per_env('gamma')})"
+    )
     p.add_argument("--eval-episodes", type=int, default=16, help="episodes per run for evaluation")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args()
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of training; evaluation uses seed + 10000"
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     torch.set_num_threads(1)
     for name in DEFAULTS if args.env == "all" else [args.env]:
         run(name, args)

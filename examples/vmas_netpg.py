@@ -26,23 +26,43 @@ from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.trainers import make_dropin_netpg
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--scenario", default="navigation")
-    p.add_argument("--n-agents", type=int, default=2)
+class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """The docstring as written, and every flag's default."""
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=_Help)
+    p.add_argument(
+        "--scenario", default="navigation", help="VMAS scenario (collisions off for navigation)"
+    )
+    p.add_argument("--n-agents", type=int, default=2, help="number of agents N")
     p.add_argument("--max-steps", type=int, default=25, help="episode length")
     p.add_argument("--replications", type=int, default=4, help="independent runs R")
     p.add_argument(
         "--samples-per-run", type=int, default=32, help="two-horizon samples M per iteration"
     )
-    p.add_argument("--iterations", type=int, default=150)
-    p.add_argument("--alpha0", type=float, default=0.1)
-    p.add_argument("--gamma", type=float, default=0.9)
-    p.add_argument("--estimator", default="auto", choices=["auto", "q", "learned_baseline"])
+    p.add_argument("--iterations", type=int, default=150, help="training iterations")
+    p.add_argument(
+        "--alpha0", type=float, default=0.1, help="initial step size (alpha_t = alpha0 / t^0.5)"
+    )
+    p.add_argument("--gamma", type=float, default=0.9, help="discount factor gamma")
+    p.add_argument(
+        "--estimator",
+        default="auto",
+        choices=["auto", "q", "learned_baseline"],
+        help="estimator of R_i: 'auto' lets the builder choose (learned_baseline on VMAS) "
+        "and print why",
+    )
     p.add_argument("--independent", action="store_true", help="independent policies (no beliefs)")
     p.add_argument("--eval-episodes", type=int, default=64, help="episodes per run for evaluation")
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args()
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of training; evaluation uses seed + 10000"
+    )
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
     torch.set_num_threads(1)
 
     extra = {"collisions": False} if args.scenario == "navigation" else {}

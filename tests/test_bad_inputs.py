@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -9,9 +11,12 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from netpg_torchrl.collectors import TwoHorizonCollector
-from netpg_torchrl.graphs import SequenceGraph, StaticGraph, time_varying_star
+from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorEnv
+from netpg_torchrl.envs.batching import make_batched_env
+from netpg_torchrl.graphs import SequenceGraph, StaticGraph, graph_from_name, time_varying_star
 from netpg_torchrl.modules import CoupledCategoricalHead, CoupledPolicy, InventoryLinearFeatures
 from netpg_torchrl.modules.beliefs import make_belief_copies, paper_parameters
+from netpg_torchrl.objectives import NetPGLoss
 from netpg_torchrl.runs.checkpoint import CHECKPOINT_NAME, CheckpointError, save_checkpoint
 from netpg_torchrl.runs.config import (
     ExperimentConfig,
@@ -20,7 +25,7 @@ from netpg_torchrl.runs.config import (
     load_config_file,
 )
 from netpg_torchrl.runs.experiment import run_experiment
-from netpg_torchrl.trainers import make_newsvendor_netpg
+from netpg_torchrl.trainers import make_dropin_netpg, make_newsvendor_netpg
 from netpg_torchrl.transforms import ConsensusTransform
 
 R, N = 2, 3
@@ -120,6 +125,22 @@ def _policy_state():
     return make_newsvendor_netpg(n_replications=R).state_dict()
 
 
+def _trainer(**kw):
+    return make_newsvendor_netpg(n_agents=N, n_replications=R, **kw)
+
+
+def _finite_fn(*, batch_size, seed):
+    return FiniteMarkovPotentialGame(n_agents=2, batch_size=batch_size, seed=seed)
+
+
+def _dropin(env_fn=_finite_fn, **kw):
+    return make_dropin_netpg(env_fn, n_replications=R, estimator="q", verbose=False, **kw)
+
+
+def _env_fn_without_return(*, n_envs, seed):
+    FiniteMarkovPotentialGame(n_agents=2, batch_size=[n_envs], seed=seed)  # forgot `return`
+
+
 def _config_file_with_typo(tmp_path):
     (tmp_path / "c.yaml").write_text("netpg:\n  n_agent: 5\n")
     load_config_file(tmp_path / "c.yaml")
@@ -149,6 +170,36 @@ CASES = [
     ("copies for N+1 agents", _consensus_on_wrong_agent_count, ValueError, r"batch dims \[\*R, 3, 3\]"),
     ("trainer state of another shape", _trainer_state_of_other_shape, ValueError, r"copies\['theta'\] has shape"),
     ("unknown logger", lambda: RunConfig(logger=["mlflow"]), ValueError, "logger='mlflow'"),
+    # library-level: envs, graphs, beliefs, loss, trainer, builders
+    ("env batch_size=[-1]", lambda: NewsvendorEnv(batch_size=[-1]), ValueError, r"batch_size must be a sequence of positive ints.*got batch_size=\[-1\]"),
+    ("env batch_size=0", lambda: NewsvendorEnv(batch_size=0), ValueError, "got batch_size=0"),
+    ("env batch_size=[2.0]", lambda: NewsvendorEnv(batch_size=[2.0]), ValueError, r"got batch_size=\[2.0\]"),
+    ("finite game batch_size=[-1]", lambda: FiniteMarkovPotentialGame(batch_size=[-1]), ValueError, r"got batch_size=\[-1\]"),
+    ("loss on a Linear", lambda: NetPGLoss(torch.nn.Linear(2, 2), gamma=0.9), TypeError, r"NetPGLoss\(policy=Linear\) needs a policy with a method holder_log_prob_sum.*CoupledPolicy"),
+    ("ring of one agent", lambda: graph_from_name("ring", 1), ValueError, "n=1: a communication graph needs n >= 2 agents"),
+    ("std = -1", lambda: paper_parameters(R, N, std=-1), ValueError, r"std=-1 must be a standard deviation: a real number >= 0"),
+    ("std = inf", lambda: paper_parameters(R, N, std=math.inf), ValueError, "std=inf must be finite"),
+    ("paper_parameters(2.0, .)", lambda: paper_parameters(2.0, N), ValueError, "n_replications must be an int >= 1, got n_replications=2.0"),
+    ("belief scale < 0", lambda: make_belief_copies(paper_parameters(R, N), scale=-0.3), ValueError, "scale=-0.3 must be a standard deviation"),
+    ("train(2.5)", lambda: _trainer().train(2.5), ValueError, "n_iterations=2.5 must be an int .*got a float"),
+    ("train('3')", lambda: _trainer().train("3"), ValueError, "n_iterations='3' must be an int .*got a str"),
+    ("train(True)", lambda: _trainer().train(True), ValueError, "n_iterations=True must be an int"),
+    ("train(callback=1)", lambda: _trainer().train(1, callback=1), TypeError, "callback=1 must be a callable"),
+    ("builder alpha0='0.1'", lambda: _trainer(alpha0="0.1"), ValueError, r"alpha0='0.1' must be positive \(a finite real"),
+    ("builder alpha0=inf", lambda: _trainer(alpha0=math.inf), ValueError, "alpha0=inf must be positive"),
+    ("builder seed=-1", lambda: _trainer(seed=-1), ValueError, r"seed=-1 must lie in \[0, "),
+    ("builder seed=1.5", lambda: _trainer(seed=1.5), ValueError, "seed=1.5 must be an int"),
+    ("builder n_replications=2.0", lambda: make_newsvendor_netpg(n_replications=2.0), ValueError, "n_replications=2.0 must be an int >= 1"),
+    ("builder init_std=-1", lambda: _trainer(init_std=-1.0), ValueError, "std=-1.0 must be a standard deviation"),
+    ("dropin env_fn returns None", lambda: _dropin(_env_fn_without_return), TypeError, "env_fn _env_fn_without_return returned NoneType, not a TorchRL EnvBase.*missing `return`"),
+    ("dropin env_fn without kwargs", lambda: _dropin(lambda: FiniteMarkovPotentialGame()), TypeError, r"env_fn <lambda>\(\) must accept the keyword arguments n_envs= \(or batch_size=\) and seed="),
+    ("dropin env_fn without seed", lambda: _dropin(lambda n_envs: None), TypeError, r"<lambda>\(n_envs\) must accept .* seed="),
+    ("dropin env_fn an env", lambda: _dropin(FiniteMarkovPotentialGame()), TypeError, "env_fn must be a callable .* not an env it built"),
+    ("dropin batched='threads'", lambda: _dropin(batched="threads"), ValueError, r"batched='threads' must be one of \['serial', 'parallel'\]"),
+    ("dropin seed=-1", lambda: _dropin(seed=-1), ValueError, r"seed=-1 must lie in \[0, "),
+    ("dropin n_replications=2.0", lambda: make_dropin_netpg(_finite_fn, n_replications=2.0), ValueError, "n_replications=2.0 must be an int"),
+    ("dropin samples_per_run=0", lambda: _dropin(samples_per_run=0), ValueError, "samples_per_run=0 must be >= 1"),
+    ("batched env batched='threads'", lambda: make_batched_env(_finite_fn, (2, 1), batched="threads"), ValueError, "batched='threads'"),
 ]  # fmt: skip
 TMP_CASES = [
     ("checkpoint of another config", _checkpoint_of_another_config, CheckpointError, "different configuration: estimator='advantage'.*n_agents=3 in the checkpoint, 4 now"),
@@ -169,3 +220,16 @@ def test_bad_input(thunk, error, match):
 def test_bad_input_on_disk(tmp_path, thunk, error, match):
     with pytest.raises(error, match=match):
         thunk(tmp_path)
+
+
+@pytest.mark.parametrize("estimator", ["q", "advantage", "td"])
+def test_a_valid_loss_prints(estimator, capsys):
+    # repr/print of a valid loss used to raise AttributeError: ... 'in_keys'.
+    loss = _trainer(estimator=estimator).loss
+    print(loss)
+    text = capsys.readouterr().out
+    assert text.startswith("NetPGLoss(") and "policy=CoupledPolicy(" in text
+    assert "out_keys=['loss_netpg', 'reward_estimate', 'return_estimate']" in text
+    assert f"in_keys={loss.in_keys}" in " ".join(text.split())
+    loss.set_keys(q_value=("agents", "q"))  # remapped keys print too
+    assert "('agents', 'q')" in repr(loss) and str(loss) == repr(loss)

@@ -252,6 +252,42 @@ def test_transform_bad_inputs() -> None:
         transform._call(TensorDict())
 
 
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+@pytest.mark.parametrize("method", ["forward", "mix", "mix_"])
+def test_non_finite_copy_is_named_instead_of_spread(method: str, bad: float) -> None:
+    copies = _copies(_gen(13))
+    copies["nested", "bias"][1, 0, 2, 1] = bad  # run 1, holder 0's belief about agent 2
+    before = copies.clone()
+    transform = ConsensusTransform(ring_graph(N), inplace=method == "mix_")
+    call = {"forward": transform, "mix": transform.mix, "mix_": transform.mix_}[method]
+    with pytest.raises(
+        ValueError,
+        match=r"copy \('nested', 'bias'\) holds 1 non-finite value\(s\).*replication \(1,\), "
+        r"holder 0, owner 2 \(agent 0's belief about agent 2\), entry \(1,\)",
+    ):
+        call(copies)
+    for key, value in copies.items(True, True):  # nothing was mixed
+        assert torch.equal(value.isfinite(), before[key].isfinite())
+        assert torch.equal(value.nan_to_num(), before[key].nan_to_num()), key
+    assert int(transform.step_count) == 0  # and the step did not advance
+
+
+def test_non_finite_own_parameters_and_opt_out() -> None:
+    copies = _copies(_gen(14))
+    copies["weight"][0, 3, 3, 0, 0] = math.nan
+    with pytest.raises(ValueError, match=r"holder 3, owner 3 \(agent 3's own parameters\)"):
+        ConsensusTransform(ring_graph(N)).mix(copies)
+    # check_finite=False mixes as before: the NaN reaches the neighbours' beliefs about 3
+    # (and, through 0 * NaN in the matmul, every holder's).
+    for transform, kw in (
+        (ConsensusTransform(ring_graph(N), check_finite=False), {}),
+        (ConsensusTransform(ring_graph(N)), {"check_finite": False}),
+    ):
+        out = transform.mix(copies, **kw)
+        assert out["weight"][0, 2, 3].isnan().any() and out["weight"][0, 4, 3].isnan().any()
+        assert not out["weight"][1:].isnan().any()  # other runs are untouched
+
+
 def test_belief_error_matches_definition() -> None:
     copies = _copies(_gen(13))
     ref = torch.zeros(R, dtype=torch.float64)

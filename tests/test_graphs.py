@@ -13,13 +13,17 @@ from netpg_torchrl.graphs import (
     check_connectivity,
     check_weights,
     complete_adjacency,
+    complete_graph,
     count_components,
     equal_neighbor_weights,
     graph_from_name,
     is_connected,
     metropolis_hastings_weights,
     ring_adjacency,
+    ring_graph,
+    round_robin_split,
     star_adjacency,
+    star_graph,
     time_varying_ring,
     time_varying_star,
     weights_from_name,
@@ -281,3 +285,65 @@ def test_check_weights_names_the_failing_property() -> None:
 def test_unknown_weight_name() -> None:
     with pytest.raises(ValueError, match="metropolis"):
         weights_from_name("uniform")
+
+
+# ------------------------------------------ Assumption 1 check: sliding windows, little memory
+def _naive_components(graph, window: int, n_starts: int) -> torch.Tensor:
+    """Union of each window materialised step by step (the obvious reference)."""
+    out = []
+    for t in range(n_starts):
+        union = torch.zeros(graph.n_agents, graph.n_agents, dtype=torch.bool)
+        for k in range(window):
+            union |= graph.adjacency(t + k)
+        out.append(count_components(union))
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("cyclic", [True, False])
+def test_window_check_equals_the_naive_unions(cyclic: bool, monkeypatch) -> None:
+    from netpg_torchrl.graphs import validation
+
+    g = _gen(3)
+    adj = torch.rand(9, 5, 5, generator=g) < 0.15
+    adj = (adj.triu(1) | adj.triu(1).mT).bool()
+    seen = {}
+    real = validation.count_components
+
+    def spy(union):
+        seen["n_comp"] = real(union)
+        return seen["n_comp"]
+
+    monkeypatch.setattr(validation, "count_components", spy)
+    for window in (1, 3, 9):
+        graph = SequenceGraph(adj, cyclic=cyclic, window=window, validate=False)
+        try:
+            check_connectivity(graph, window)
+        except ValueError:
+            pass
+        n_starts = 9 if cyclic else 9 - window + 1
+        assert torch.equal(seen["n_comp"], _naive_components(graph, window, n_starts)), window
+
+
+def test_long_period_is_checked_without_materialising_every_window() -> None:
+    # period x window x N x N bools would be 250 GB for period = 100000; the running
+    # count needs (period + window) x N x N int32 (20 MB).
+    graph = graph_from_name("tv_star", 5, period=100_000)
+    assert graph.window == 100_000
+    table = round_robin_split(star_adjacency(5), 100_000)
+    table[:, 0, 1] = table[:, 1, 0] = False  # agent 1 never connects
+    with pytest.raises(ValueError, match=r"steps 0\.\.99999 has 2 connected components"):
+        SequenceGraph(table, window=100_000, name="tv_star")
+
+
+@pytest.mark.parametrize("name", GRAPH_NAMES)
+def test_named_graphs_need_two_agents(name: str) -> None:
+    with pytest.raises(ValueError, match="n=1: a communication graph needs n >= 2 agents"):
+        graph_from_name(name, 1, generator=_gen())
+
+
+@pytest.mark.parametrize(
+    "maker", [complete_graph, ring_graph, star_graph, time_varying_ring, time_varying_star]
+)
+def test_named_builders_need_two_agents(maker) -> None:
+    with pytest.raises(ValueError, match="n=1: a communication graph needs n >= 2 agents"):
+        maker(1)

@@ -4,15 +4,90 @@ from __future__ import annotations
 
 import inspect
 import math
-from collections.abc import Callable
+import numbers
+from collections.abc import Callable, Sequence
 from typing import Literal
 
+import torch
 from torchrl.envs import BatchSizeTransform, EnvBase, ParallelEnv, SerialEnv, TransformedEnv
 
-__all__ = ["EnvFn", "ReshapeBatch", "make_batched_env", "supports_reset_to_state"]
+__all__ = [
+    "BATCHED_MODES",
+    "EnvFn",
+    "ReshapeBatch",
+    "check_batch_size",
+    "check_env_fn",
+    "make_batched_env",
+    "supports_reset_to_state",
+]
 
 #: An env factory ``env_fn(n_envs=..., seed=...)`` (or ``env_fn(batch_size=..., seed=...)``).
 EnvFn = Callable[..., EnvBase]
+
+#: How :func:`make_batched_env` stacks an unbatched env.
+BATCHED_MODES = ("serial", "parallel")
+
+
+def check_batch_size(
+    batch_size: Sequence[int] | torch.Size | int, *, name: str = "batch_size"
+) -> torch.Size:
+    """``batch_size`` as a ``torch.Size`` of positive ints, or a ``ValueError`` naming it.
+
+    An int ``B`` means ``[B]``; ``()`` is an unbatched env.
+    """
+    dims = (batch_size,) if isinstance(batch_size, numbers.Integral) else batch_size
+    try:
+        dims = tuple(dims)
+    except TypeError:
+        dims = None
+    bad = dims is None or any(
+        isinstance(d, bool) or not isinstance(d, numbers.Integral) or d < 1 for d in dims
+    )
+    if bad:
+        raise ValueError(
+            f"{name} must be a sequence of positive ints (the batch dims, e.g. {name}=[8] or "
+            f"[4, 2]; () for an unbatched env), got {name}={batch_size!r}."
+        )
+    return torch.Size(int(d) for d in dims)
+
+
+def check_env_fn(env_fn: EnvFn) -> None:
+    """Raise a ``TypeError`` unless ``env_fn`` can be called as :func:`make_batched_env` calls it.
+
+    That is ``env_fn(batch_size=..., seed=...)`` or ``env_fn(n_envs=..., seed=...)``
+    (``**kwargs`` accepts both). Callables without an inspectable signature pass.
+    """
+    if isinstance(env_fn, EnvBase) or not callable(env_fn):
+        raise TypeError(
+            f"env_fn must be a callable env_fn(n_envs=..., seed=...) -> EnvBase, got "
+            f"{type(env_fn).__name__}; pass the factory itself, not an env it built."
+        )
+    try:
+        params = inspect.signature(env_fn).parameters
+    except (TypeError, ValueError):  # builtins and some C callables: cannot tell
+        return
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return
+    by_keyword = {
+        n
+        for n, p in params.items()
+        if p.kind in (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    }
+    if "seed" not in by_keyword or not by_keyword & {"n_envs", "batch_size"}:
+        name = getattr(env_fn, "__name__", type(env_fn).__name__)
+        raise TypeError(
+            f"env_fn {name}{inspect.signature(env_fn)} must accept the keyword arguments "
+            "n_envs= (or batch_size=) and seed=: it is called as env_fn(n_envs=B, seed=s) or "
+            "env_fn(batch_size=shape, seed=s). Define it as `def env_fn(*, n_envs, seed): ...`."
+        )
+
+
+def _check_batched(batched: str) -> None:
+    if batched not in BATCHED_MODES:
+        raise ValueError(
+            f"batched={batched!r} must be one of {list(BATCHED_MODES)}: 'serial' stacks an "
+            "unbatched env in a SerialEnv (the default), 'parallel' in a ParallelEnv."
+        )
 
 
 def supports_reset_to_state(env: EnvBase) -> bool:
@@ -50,10 +125,22 @@ class _Reshape:
 
 
 def _call_factory(env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int) -> EnvBase:
-    params = inspect.signature(env_fn).parameters
+    try:
+        params = inspect.signature(env_fn).parameters
+    except (TypeError, ValueError):
+        params = {}
     if "batch_size" in params:
-        return env_fn(batch_size=batch_shape, seed=seed)
-    return env_fn(n_envs=math.prod(batch_shape), seed=seed)
+        env = env_fn(batch_size=batch_shape, seed=seed)
+    else:
+        env = env_fn(n_envs=math.prod(batch_shape), seed=seed)
+    if not isinstance(env, EnvBase):
+        name = getattr(env_fn, "__name__", type(env_fn).__name__)
+        raise TypeError(
+            f"env_fn {name} returned {type(env).__name__}, not a TorchRL EnvBase: it must "
+            "return the env it builds (a missing `return`?), e.g. VmasEnv(...) or "
+            "PettingZooWrapper(...)."
+        )
+    return env
 
 
 def make_batched_env(
@@ -70,7 +157,9 @@ def make_batched_env(
     reshaped (``BatchSizeTransform``); an unbatched ``[]`` one is rebuilt ``B`` times
     with seeds ``seed, seed + 1, ...`` inside a ``SerialEnv`` (or ``ParallelEnv``).
     """
-    shape = tuple(int(s) for s in batch_shape)
+    check_env_fn(env_fn)
+    _check_batched(batched)
+    shape = tuple(check_batch_size(batch_shape, name="batch_shape"))
     total = math.prod(shape)
     env = _call_factory(env_fn, shape, seed)
     bs = tuple(env.batch_size)
@@ -78,8 +167,6 @@ def make_batched_env(
         return env
     if bs == ():
         env.close()
-        if batched not in ("serial", "parallel"):
-            raise ValueError(f"batched={batched!r} must be 'serial' or 'parallel'.")
         cls = SerialEnv if batched == "serial" else ParallelEnv
         kwargs = [{"n_envs": 1, "seed": seed + k} for k in range(total)]
         env = cls(total, env_fn, create_env_kwargs=kwargs)

@@ -10,11 +10,14 @@ autograd gives the exact ``nabla u(theta)`` the estimators are tested against.
 from __future__ import annotations
 
 import itertools
+import numbers
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from netpg_torchrl.envs.batching import check_batch_size
 
 __all__ = ["FiniteMarkovPotentialGame", "exact_value", "joint_actions"]
 
@@ -48,9 +51,11 @@ class FiniteMarkovPotentialGame(EnvBase):
         seed: int | None = None,
         device="cpu",
     ):
-        super().__init__(device=device, batch_size=torch.Size(batch_size))
-        if n_agents < 2 or n_states < 1 or n_actions < 2:
-            raise ValueError("need n_agents >= 2, n_states >= 1, n_actions >= 2.")
+        for name, value, low in (("n_agents", n_agents, 2), ("n_states", n_states, 1),
+                                 ("n_actions", n_actions, 2)):  # fmt: skip
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                raise ValueError(f"{name} must be an int >= {low}, got {name}={value!r}.")
+        super().__init__(device=device, batch_size=check_batch_size(batch_size))
         self.n_agents, self.n_states, self.n_actions = n_agents, n_states, n_actions
         g = torch.Generator().manual_seed(table_seed)
         n_joint = n_actions**n_agents

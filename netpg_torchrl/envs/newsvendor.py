@@ -7,7 +7,6 @@ specs, keys, validation, resets and batching around
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Sequence
 
 import torch
@@ -15,6 +14,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from netpg_torchrl.envs.batching import check_batch_size
 from netpg_torchrl.envs.newsvendor_math import newsvendor_step, validate_newsvendor_params
 
 __all__ = ["NewsvendorEnv", "validate_newsvendor_params"]
@@ -126,9 +126,7 @@ class NewsvendorEnv(EnvBase):
         )
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got dtype={dtype!r}.")
-        if isinstance(batch_size, numbers.Integral):
-            batch_size = (int(batch_size),)
-        batch_size = torch.Size(batch_size)
+        batch_size = check_batch_size(batch_size)
         super().__init__(device=device, batch_size=batch_size)
         self.n_agents = int(n_agents)
         self.demand = float(demand)

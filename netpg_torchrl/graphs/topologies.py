@@ -47,6 +47,17 @@ def _check_n(n: int) -> None:
         raise ValueError(f"n (number of agents) must be a positive int, got {n!r}.")
 
 
+def _check_network_size(n: int) -> None:
+    """The named graphs connect agents, so they need two of them."""
+    _check_n(n)
+    if n < 2:
+        raise ValueError(
+            f"n={n}: a communication graph needs n >= 2 agents (with one agent there is no one "
+            "to exchange beliefs with); pass the number of agents, or use independent "
+            "policies (no consensus) for a single agent."
+        )
+
+
 def complete_adjacency(n: int) -> torch.Tensor:
     """Complete graph: every pair of distinct agents is connected. Bool ``[n, n]``."""
     _check_n(n)
@@ -286,16 +297,19 @@ class ErdosRenyiGraph(CommunicationGraph):
 
 def complete_graph(n: int) -> StaticGraph:
     """Static complete graph ("perfect" network of the paper's Fig. ``fig_net_top``)."""
+    _check_network_size(n)
     return StaticGraph(complete_adjacency(n), name="complete")
 
 
 def ring_graph(n: int) -> StaticGraph:
     """Static ring."""
+    _check_network_size(n)
     return StaticGraph(ring_adjacency(n), name="ring")
 
 
 def star_graph(n: int, center: int = 0) -> StaticGraph:
     """Static star centred on ``center``."""
+    _check_network_size(n)
     return StaticGraph(star_adjacency(n, center), name="star")
 
 
@@ -304,6 +318,7 @@ def time_varying_ring(n: int, period: int = 5, *, validate: bool = True) -> Sequ
 
     The paper's experiments use ``period = 5`` with ``N = 5``: one edge per step.
     """
+    _check_network_size(n)
     return SequenceGraph(
         round_robin_split(ring_adjacency(n), period),
         cyclic=True,
@@ -322,6 +337,7 @@ def time_varying_star(
     union of edges form a star network in every five iterations"); with ``N = 5``
     and ``period = 5`` one step of each cycle has no edge.
     """
+    _check_network_size(n)
     return SequenceGraph(
         round_robin_split(star_adjacency(n, center), period),
         cyclic=True,
@@ -342,8 +358,11 @@ def graph_from_name(
     """Build a built-in graph by name: one of ``GRAPH_NAMES``.
 
     ``period`` is used by ``"tv_ring"``/``"tv_star"``; ``p`` and ``generator``
-    (required there) by ``"erdos_renyi"``.
+    (required there) by ``"erdos_renyi"``. ``n >= 2`` agents.
     """
+    if name not in GRAPH_NAMES:
+        raise ValueError(f"unknown graph name {name!r}; valid names are {list(GRAPH_NAMES)}.")
+    _check_network_size(n)
     if name == "complete":
         return complete_graph(n)
     if name == "ring":
@@ -354,11 +373,9 @@ def graph_from_name(
         return time_varying_ring(n, period)
     if name == "tv_star":
         return time_varying_star(n, period)
-    if name == "erdos_renyi":
-        if generator is None:
-            raise ValueError(
-                "graph 'erdos_renyi' needs generator=torch.Generator().manual_seed(seed); "
-                "the package never uses the global RNG."
-            )
-        return ErdosRenyiGraph(n, p, generator=generator)
-    raise ValueError(f"unknown graph name {name!r}; valid names are {list(GRAPH_NAMES)}.")
+    if generator is None:  # "erdos_renyi"
+        raise ValueError(
+            "graph 'erdos_renyi' needs generator=torch.Generator().manual_seed(seed); "
+            "the package never uses the global RNG."
+        )
+    return ErdosRenyiGraph(n, p, generator=generator)

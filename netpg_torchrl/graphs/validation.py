@@ -92,9 +92,13 @@ def check_connectivity(graph: CommunicationGraph, window: int) -> None:
                 f"window={window} is longer than the {period} steps of the non-cyclic graph "
                 f"{graph.name!r}; pass window <= {period}."
             )
-    starts = torch.arange(n_starts)
-    steps = starts[:, None] + torch.arange(window)[None, :]  # [n_starts, window]
-    union = graph.adjacency(steps).any(dim=-3)  # [n_starts, N, N]
+    # Sliding-window unions from a running count of each edge over the steps
+    # 0..n_starts+window-2: memory O((period + window) N^2) instead of the
+    # O(period * window * N^2) of materialising every window (80 GB for period=1e5).
+    adj = graph.adjacency(torch.arange(n_starts + window - 1))  # [S, N, N]
+    counts = torch.zeros(adj.shape[0] + 1, *adj.shape[1:], dtype=torch.int32, device=adj.device)
+    torch.cumsum(adj, 0, dtype=torch.int32, out=counts[1:])
+    union = (counts[window:] - counts[:n_starts]) > 0  # [n_starts, N, N]
     n_comp = count_components(union)
     bad = (n_comp != 1).nonzero()
     if bad.numel():

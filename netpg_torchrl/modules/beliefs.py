@@ -11,6 +11,8 @@ an agent always knows its own parameters). Any parameter tree fits: the paper's
 
 from __future__ import annotations
 
+import math
+import numbers
 from typing import Literal
 
 import torch
@@ -60,6 +62,8 @@ def make_belief_copies(
         raise ValueError(
             f"init={init!r} is not a belief initialisation; use 'exact', 'noisy', 'independent' or 'zeros'."
         )
+    if init in ("noisy", "independent"):
+        _check_std("scale", scale)
     if params.batch_dims < 1:
         raise ValueError(
             "params must have batch dims [*replications, n_agents]; got batch_size "
@@ -111,6 +115,16 @@ def grad_to_diagonal(copies: TensorDictBase) -> TensorDictBase:
     return copies.apply(mask)
 
 
+def _check_std(name: str, value: float) -> None:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0:
+        raise ValueError(
+            f"{name}={value!r} must be a standard deviation: a real number >= 0 (the paper "
+            f"draws from N(0, 0.3^2), {name}=0.3)."
+        )
+    if not math.isfinite(value):
+        raise ValueError(f"{name}={value!r} must be finite; the paper uses {name}=0.3.")
+
+
 def _check_square(copies: TensorDictBase) -> None:
     bs = copies.batch_size
     if len(bs) < 2 or bs[-1] != bs[-2]:
@@ -134,6 +148,14 @@ def paper_parameters(
     Returns true parameters with batch ``[R, N]`` and leaf ``"theta"`` of shape
     ``[R, N, K, 2]`` (Section V, "Numerical Setup": ``std = 0.3``, ``K = N``).
     """
+    for name, value, low in (
+        ("n_replications", n_replications, 1),
+        ("n_agents", n_agents, 1),
+        ("n_actions", n_agents if n_actions is None else n_actions, 1),
+    ):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {name}={value!r}.")
+    _check_std("std", std)
     k = n_actions or n_agents
     theta = std * torch.randn(n_replications, n_agents, k, 2, generator=generator, dtype=dtype)
     return TensorDict({"theta": theta}, batch_size=[n_replications, n_agents])

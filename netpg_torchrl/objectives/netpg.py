@@ -125,6 +125,14 @@ class NetPGLoss(LossModule):
         reduction: Reduction | None = None,
         replication_dims: int | None = None,
     ):
+        if not callable(getattr(policy, "holder_log_prob_sum", None)):
+            raise TypeError(
+                f"NetPGLoss(policy={type(policy).__name__}) needs a policy with a method "
+                "holder_log_prob_sum(td) -> [*R, *M, N] (every holder's sum_n log pi_n(a_n) "
+                "under its own beliefs), which it lacks: pass a "
+                "netpg_torchrl.modules.CoupledPolicy, e.g. make_coupled_policy(env, ...) or "
+                "CoupledPolicy(CoupledCategoricalHead(copies, ...))."
+            )
         if estimator not in ESTIMATORS:
             raise ValueError(f"estimator={estimator!r} is not one of {ESTIMATORS}.")
         reduction = "sum" if reduction is None else reduction

@@ -34,14 +34,17 @@ Estimators (``estimator=``):
 
 from __future__ import annotations
 
+import numbers
 from typing import Any, Literal
 
 from torchrl.envs import EnvBase
 
 from netpg_torchrl.collectors.two_horizon import TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.batching import (
+    BATCHED_MODES,
     EnvFn,
     ReshapeBatch,
+    check_env_fn,
     make_batched_env,
     supports_reset_to_state,
 )
@@ -51,7 +54,7 @@ from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_poli
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline, LearnedBaselineLoss
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
-from netpg_torchrl.trainers.newsvendor import seed_streams
+from netpg_torchrl.trainers.newsvendor import check_count, seed_streams
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
 __all__ = [
@@ -75,13 +78,16 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
         if restorable:
             return "advantage", (
                 f"{name} can be reset to a saved state, so the paper's advantage estimator "
-                "(eq. eq_r_info_1: hat Q - hat V from a value rollout restarted at s_T1) is available"
+                "hat Q - hat V (the advantage estimate, eq_r_info_1; hat V from a value rollout "
+                "restarted at s_T1) is available"
             )
         return "learned_baseline", (
             f"{name} cannot be reset to a saved state (no value rollouts from s_T1 for the "
             "advantage/TD estimators); using hat Q - b(s_T1) with a learned state-value "
-            "baseline: it adds no bias by Lemma lem_pg_def (b is evaluated before it is fitted "
-            "on the batch) and has lower variance than plain 'q' once b tracks V"
+            "baseline (b is evaluated before it is fitted on the batch). With exact beliefs it "
+            "adds no bias, by the policy gradient theorem with a state baseline (Lemma "
+            "lem_pg_def); with inexact beliefs the baseline no longer cancels exactly. It has "
+            "lower variance than plain 'q' once b tracks V"
         )
     if estimator not in DROPIN_ESTIMATORS:
         raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
@@ -163,10 +169,18 @@ def make_dropin_netpg(
         baseline (or ``None``; ``trainer.baseline_loss`` / ``.baseline_optimizer`` fit
         it), and ``trainer.estimator`` / ``.estimator_reason`` record the choice.
     """
-    if n_replications < 1 or samples_per_run < 1:
+    check_env_fn(env_fn)
+    n_replications = check_count(n_replications, "n_replications")
+    samples_per_run = check_count(samples_per_run, "samples_per_run")
+    if batched not in BATCHED_MODES:
         raise ValueError(
-            f"n_replications={n_replications} and samples_per_run={samples_per_run} must be >= 1."
+            f"batched={batched!r} must be one of {list(BATCHED_MODES)}: how an unbatched env "
+            "is stacked ('serial': SerialEnv, the default; 'parallel': ParallelEnv)."
         )
+    if isinstance(baseline_warmup, bool) or not isinstance(baseline_warmup, numbers.Integral):
+        raise ValueError(f"baseline_warmup={baseline_warmup!r} must be an int >= 0.")
+    if baseline_warmup < 0:
+        raise ValueError(f"baseline_warmup={baseline_warmup} must be >= 0.")
     streams = seed_streams(seed, ("init", "actions", "horizons", "baseline"))
     runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
     if estimator is not None and estimator not in DROPIN_ESTIMATORS:
@@ -176,7 +190,7 @@ def make_dropin_netpg(
         chosen, reason = choose_estimator(env)
         if chosen == "advantage":  # rebuild with the value-rollout lane
             env.close()
-            env = make_batched_env(env_fn, (*runs, lanes_for(chosen)), seed=seed)
+            env = make_batched_env(env_fn, (*runs, lanes_for(chosen)), seed=seed, batched=batched)
     else:
         lanes = lanes_for(_collector_estimator(estimator))
         env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)

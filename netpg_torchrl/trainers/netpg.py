@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import math
+import numbers
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -102,8 +104,14 @@ class NetPGTrainer:
         baseline_loss: LearnedBaselineLoss | None = None,
         baseline_optimizer: torch.optim.Optimizer | None = None,
     ):
-        if not alpha0 > 0:
-            raise ValueError(f"alpha0={alpha0} must be positive.")
+        if (
+            isinstance(alpha0, bool)
+            or not isinstance(alpha0, numbers.Real)
+            or not 0 < alpha0 < math.inf
+        ):
+            raise ValueError(
+                f"alpha0={alpha0!r} must be positive (a finite real step size alpha_0 > 0)."
+            )
         postproc = getattr(collector, "postproc", None)
         if baseline_loss is None and isinstance(postproc, LearnedBaseline):
             warnings.warn(
@@ -258,7 +266,9 @@ class NetPGTrainer:
         self.scheduler.step()
         self.fit_baseline(batch)  # after the policy loss: b(s_T1) above was fixed before it
         if self.consensus is not None:
-            self.consensus.mix_(self.copies, step=self.iteration)
+            # NaN/inf is the guard's to report (it names the iteration and the run layer
+            # keeps the last checkpoint), so the transform's own check is off here.
+            self.consensus.mix_(self.copies, step=self.iteration, check_finite=False)
         self.iteration += 1
         rep = self.copies.batch_size[:-2]
         with torch.no_grad():
@@ -286,8 +296,17 @@ class NetPGTrainer:
         progress: bool = False,
     ) -> TensorDict:
         """Runs ``n_iterations`` and returns the stacked metrics ``[T, *R]``."""
+        if isinstance(n_iterations, bool) or not isinstance(n_iterations, numbers.Integral):
+            raise ValueError(
+                f"n_iterations={n_iterations!r} must be an int (the number of iterations to "
+                f"run), got a {type(n_iterations).__name__}; e.g. trainer.train(100)."
+            )
         if n_iterations < 1:
-            raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
+            raise ValueError(f"n_iterations={n_iterations} must be >= 1; e.g. trainer.train(100).")
+        if callback is not None and not callable(callback):
+            raise TypeError(
+                f"callback={callback!r} must be a callable callback(iteration, metrics) or None."
+            )
         it = range(n_iterations)
         if progress:
             from tqdm.auto import tqdm

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from typing import Literal
 
 import torch
@@ -19,16 +20,45 @@ from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
-__all__ = ["make_newsvendor_netpg", "seed_streams"]
+__all__ = ["MAX_SEED", "check_count", "check_seed", "make_newsvendor_netpg", "seed_streams"]
 
 PolicyKind = Literal["coupled", "independent"]
 
 
+#: ``seed * _STRIDE + k`` seeds stream ``k``; torch seeds are 64-bit unsigned.
+_STRIDE = 1_000_003
+MAX_SEED = (2**64 - 1 - 16) // _STRIDE
+
+
+def check_seed(seed: int, *, name: str = "seed") -> int:
+    """``seed`` as an int in ``[0, MAX_SEED]``, or a ``ValueError`` naming it."""
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise ValueError(
+            f"{name}={seed!r} must be an int (got a {type(seed).__name__}); e.g. {name}=0."
+        )
+    if not 0 <= seed <= MAX_SEED:
+        raise ValueError(
+            f"{name}={seed} must lie in [0, {MAX_SEED}] (it seeds torch generators and "
+            f"the env, which take non-negative 64-bit seeds); e.g. {name}=0."
+        )
+    return int(seed)
+
+
+def check_count(value: int, name: str) -> int:
+    """``value`` as an int ``>= 1``, or a ``ValueError`` naming it."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(
+            f"{name}={value!r} must be an int >= 1 (got a {type(value).__name__}); e.g. {name}=4."
+        )
+    if value < 1:
+        raise ValueError(f"{name}={value} must be >= 1.")
+    return int(value)
+
+
 def seed_streams(seed: int, names: tuple[str, ...]) -> dict[str, torch.Generator]:
     """One generator per named random stream, derived from ``seed`` (no global RNG)."""
-    return {
-        n: torch.Generator().manual_seed(int(seed) * 1_000_003 + i) for i, n in enumerate(names)
-    }
+    seed = check_seed(seed)
+    return {n: torch.Generator().manual_seed(seed * _STRIDE + i) for i, n in enumerate(names)}
 
 
 def make_newsvendor_netpg(
@@ -63,8 +93,8 @@ def make_newsvendor_netpg(
     """
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
-    if n_replications < 1:
-        raise ValueError(f"n_replications={n_replications} must be >= 1.")
+    n_replications = check_count(n_replications, "n_replications")
+    seed = check_seed(seed)
     game = NewsvendorParams(
         n_agents=n_agents,
         demand=demand,

@@ -159,6 +159,10 @@ class ConsensusTransform(Transform):
             Other entries pass through unchanged.
         inplace: whether ``transform(td)`` writes into ``td`` (:meth:`mix_`) instead
             of returning a new TensorDict (:meth:`mix`).
+        check_finite: raise a ``ValueError`` naming the leaf, replication, holder and
+            owner when a copy to be mixed holds NaN/inf, instead of spreading it to
+            every neighbour's beliefs (one ``isfinite().all()`` reduction per call).
+            :meth:`mix` and :meth:`mix_` take a per-call override.
 
     The buffer ``step_count`` is the next step index: a scalar, or ``[*R]`` after
     ``reset_step(tensor)`` for replications at different steps.
@@ -171,6 +175,7 @@ class ConsensusTransform(Transform):
         weights: str | WeightRule = "equal",
         in_keys: Sequence[NestedKey] | None = None,
         inplace: bool = False,
+        check_finite: bool = True,
     ) -> None:
         if not isinstance(graph, CommunicationGraph):
             raise TypeError(
@@ -194,6 +199,7 @@ class ConsensusTransform(Transform):
         # ~1e-8 row-sum errors and a belief-error floor there).
         self._rule_takes_dtype = isinstance(weights, str)
         self.inplace = inplace
+        self.check_finite = bool(check_finite)
         self.register_buffer("step_count", torch.zeros((), dtype=torch.int64))
         n = graph.n_agents
         probe = torch.stack([complete_adjacency(n), star_adjacency(n)])
@@ -245,12 +251,47 @@ class ConsensusTransform(Transform):
             )
         return tensordict.select(*self.in_keys)
 
+    def _check_finite(self, selected: TensorDictBase, check: bool | None) -> None:
+        if not (self.check_finite if check is None else check):
+            return
+        leaves = [
+            (key, x)
+            for key, x in selected.items(include_nested=True, leaves_only=True)
+            if x.is_floating_point()
+        ]
+        if not leaves:
+            return
+        ok = torch.stack([torch.isfinite(x).all() for _, x in leaves])
+        if bool(ok.all()):  # the common case: one device sync per call
+            return
+        key, x = leaves[int((~ok).nonzero()[0, 0])]
+        bad = ~torch.isfinite(x.detach())
+        first = bad.nonzero()[0].tolist()
+        nb = selected.batch_dims
+        rep, holder, owner = first[: nb - 2], first[nb - 2], first[nb - 1]
+        what = "own parameters" if holder == owner else f"belief about agent {owner}"
+        where = f"replication {tuple(rep)}, " if rep else ""
+        raise ValueError(
+            f"ConsensusTransform: parameter copy {key!r} holds {int(bad.sum())} non-finite "
+            f"value(s) (NaN/inf); the first is at {where}holder {holder}, owner {owner} "
+            f"(agent {holder}'s {what}), entry {tuple(first[nb:])}, value "
+            f"{x[tuple(first)].item()}. Mixing would spread it to every holder's belief about "
+            f"agent {owner} in that run (the mixing matmul has 0 * NaN = NaN). Find what "
+            "produced it (a diverging step size alpha0, NaN rewards), or pass "
+            "check_finite=False to mix anyway."
+        )
+
     def mix(
-        self, tensordict: TensorDictBase, step: int | torch.Tensor | None = None
+        self,
+        tensordict: TensorDictBase,
+        step: int | torch.Tensor | None = None,
+        *,
+        check_finite: bool | None = None,
     ) -> TensorDictBase:
         """New TensorDict with the ``in_keys`` mixed at ``step``; does not advance the counter."""
         self._check_copies(tensordict)
         selected = self._selected(tensordict)
+        self._check_finite(selected, check_finite)
         mixed = consensus_td(selected, self._weights_for(selected, step))
         if not self.in_keys:
             return mixed
@@ -258,7 +299,11 @@ class ConsensusTransform(Transform):
         return out.update(mixed)
 
     def mix_(
-        self, tensordict: TensorDictBase, step: int | torch.Tensor | None = None
+        self,
+        tensordict: TensorDictBase,
+        step: int | torch.Tensor | None = None,
+        *,
+        check_finite: bool | None = None,
     ) -> TensorDictBase:
         """Mix in place under ``no_grad``, copying into the existing tensors.
 
@@ -268,6 +313,7 @@ class ConsensusTransform(Transform):
         self._check_copies(tensordict)
         with torch.no_grad():
             selected = self._selected(tensordict)
+            self._check_finite(selected, check_finite)
             mixed = consensus_td(selected, self._weights_for(selected, step))
             tensordict.update_(mixed)
         return tensordict
