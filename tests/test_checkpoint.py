@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -230,3 +231,159 @@ def test_sigterm_saves_and_resume_continues(tmp_path):
     ref = _steps(make_newsvendor_netpg(**SMALL), n)
     for key in ref.keys():
         assert torch.equal(got[key], ref[key]), key
+
+
+# Non-default flags: resuming must restore every one of them from the checkpoint.
+FLAGS = [
+    *("--replications", "2", "--seed", "3", "--estimator", "td", "--alpha0", "0.5"),
+    *("--logger", "csv", "--no-progress", "--no-plot", "--checkpoint-every", "1"),
+]
+FLAGS_AS_KWARGS = {"n_replications": 2, "seed": 3, "estimator": "td", "alpha0": 0.5}
+
+
+def _interrupt_at_step(monkeypatch, k: int, sig=signal.SIGINT):
+    """Make the torchrl trainer deliver ``sig`` to this process during its ``k``-th step (a Ctrl-C)."""
+    from netpg_torchrl.runs import backends
+
+    real = backends.BUILDERS["torchrl"]
+
+    def builder(cfg):
+        trainer = real(cfg)
+        step, calls = trainer.step, [0]
+
+        def interrupted_step():
+            calls[0] += 1
+            if calls[0] == k:
+                os.kill(os.getpid(), sig)
+            return step()
+
+        trainer.step = interrupted_step
+        return trainer
+
+    monkeypatch.setitem(backends.BUILDERS, "torchrl", builder)
+
+
+def test_the_printed_resume_advice_works_as_printed(tmp_path, monkeypatch, capsys):
+    """Ctrl-C after iteration 2 of 5, then exactly the advice printed: the saved config is restored."""
+    import shlex
+
+    out = tmp_path / "run"
+    example = _load_example()
+    with monkeypatch.context() as m:
+        _interrupt_at_step(m, 2)
+        code = example.main([*FLAGS, "--iterations", "5", "--output-dir", str(out)])
+    assert code == 128 + signal.SIGINT
+    printed = capsys.readouterr().out
+    advice = next(line for line in printed.splitlines() if "Continue with" in line)
+    args = shlex.split(advice.split("Continue with", 1)[1])
+    assert args == ["--resume", "--output-dir", str(out)]
+    assert example.main(args) == 0  # only --resume --output-dir: 2 replications, td, alpha0 0.5
+    got = torch.load(out / "metrics.pt", weights_only=True)
+    ref = _steps(make_newsvendor_netpg(**FLAGS_AS_KWARGS), 5)  # continued up to the saved 5
+    for key in ref.keys():
+        assert torch.equal(got[key], ref[key]), key
+    # the CSV logs hold each iteration once
+    rows = (out / "csv").glob("*/scalars/reward/mean.csv")
+    assert [r.split(",")[0] for r in next(rows).read_text().splitlines()] == list("12345")
+
+
+def test_resume_refuses_flags_that_change_the_run(tmp_path, capsys):
+    from netpg_torchrl.runs.config import parse_args, resume_config
+
+    out = tmp_path / "run"
+    run_experiment(_cfg(out, 2), log=None)
+    cfg = parse_args(["--resume", "--output-dir", str(out)])
+    assert cfg.netpg == NetPGConfig(**SMALL) and cfg.run.n_iterations == 2
+    assert cfg.run.logger == ["none"] and cfg.run.checkpoint_every == 2  # restored too
+    # safe to change: how far, and the reporting
+    more = parse_args(
+        ["--resume", "--output-dir", str(out), "--iterations", "9", "--logger", "csv"]
+    )
+    assert more.run.n_iterations == 9 and more.run.logger == ["csv"] and more.netpg == cfg.netpg
+    # the same values as saved are fine, in any spelling
+    parse_args(["--resume", "--output-dir", str(out), "--seed", "3", "--alpha0", "0.1"])
+    with pytest.raises(SystemExit) as info:
+        parse_args(["--resume", "--output-dir", str(out), "--seed", "9", "--backend", "fused"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "Traceback" not in err
+    assert "--seed 9 (saved: 3)" in err and "--backend 'fused' (saved: 'torchrl')" in err
+    with pytest.raises(ValueError, match=r"--estimator 'q' \(saved: 'advantage'\) differ"):
+        resume_config(out, {"netpg": {"estimator": "q"}})
+
+
+def test_resume_with_fewer_iterations_than_done_says_so(tmp_path):
+    out = tmp_path / "run"
+    run_experiment(_cfg(out, 4), log=None)
+    saved = (out / "config.yaml").read_text()
+    with pytest.raises(CheckpointError, match=r"went further: its checkpoint has done 4 .* N > 4"):
+        run_experiment(_cfg(out, 3, resume=True), log=None)
+    with pytest.raises(CheckpointError, match="is already complete"):
+        run_experiment(_cfg(out, 4, resume=True), log=None)
+    assert (out / "config.yaml").read_text() == saved  # nothing rewritten
+
+
+@pytest.mark.parametrize(
+    "setup, extra, match",
+    [
+        ("none", [], "no checkpoint at .*nothing to resume"),
+        ("corrupt", [], "corrupt or truncated"),
+        ("ok", ["--estimator", "q"], r"--estimator 'q' \(saved: 'advantage'\)"),
+        ("old", [], "holds a config this version cannot use"),
+        ("fused", ["--backend", "fused"], "backend='fused' .* nothing to resume"),
+        ("fused", [], "used backend='fused', which keeps no checkpoint"),
+    ],
+)
+def test_resume_errors_exit_2_with_one_line(tmp_path, capsys, setup, extra, match):
+    out = tmp_path / "run"
+    out.mkdir()
+    if setup in ("ok", "corrupt", "old"):
+        run_experiment(_cfg(out, 2), log=None)
+    if setup == "corrupt":
+        (out / CHECKPOINT_NAME).write_bytes(b"not a checkpoint")
+    if setup == "old":
+        data = load_checkpoint(out / CHECKPOINT_NAME)
+        data["config"]["netpg"]["n_agent"] = 5  # a field this version does not know
+        torch.save(data, out / CHECKPOINT_NAME)
+    if setup == "fused":
+        run_experiment(_cfg(out, 2, backend="fused"), log=None)
+    try:
+        code = _load_example().main(["--resume", "--output-dir", str(out), *extra])
+    except SystemExit as exit_:  # errors found while parsing exit through argparse
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    (line,) = [line for line in err.splitlines() if ": error: " in line]  # (after the usage)
+    assert re.search(match, line), err
+
+
+def test_sigint_on_the_fused_backend_keeps_the_metrics(tmp_path, monkeypatch):
+    """Ctrl-C during the one engine.run call: clean stop, 130, and the first k iterations saved."""
+    from netpg_torchrl.runs import backends
+
+    real = backends.BUILDERS["fused"]
+
+    def builder(cfg):
+        engine = real(cfg)
+        update, calls = engine._update, [0]
+
+        def interrupted_update(idx, record):
+            calls[0] += 1
+            if calls[0] == 10:
+                os.kill(os.getpid(), signal.SIGINT)
+            return update(idx, record)
+
+        engine._update = interrupted_update
+        return engine
+
+    monkeypatch.setitem(backends.BUILDERS, "fused", builder)
+    res = run_experiment(_cfg(tmp_path, 30, backend="fused"), log=None)
+    assert res.exit_code == 128 + signal.SIGINT
+    k = res.metrics.shape[0]
+    assert 1 <= k < 30 and "checkpoint" not in res.files
+    assert "keeps no checkpoint to resume" in res.report()
+    monkeypatch.setitem(backends.BUILDERS, "fused", real)
+    ref = backends.build_backend(res.config).advance(30)  # the uninterrupted run
+    for key in ref.keys():  # the saved iterations are exactly its first k
+        assert torch.equal(res.metrics[key], ref[key][:k]), key
+    saved = torch.load(tmp_path / "metrics.pt", weights_only=True)
+    assert saved["reward"].shape[0] == k

@@ -175,3 +175,47 @@ def test_saved_config_round_trips(tmp_path):
         assert again.exp_name == cfg.exp_name and again.output_dir == cfg.output_dir
     assert cfg.exp_name == "newsvendor_coupled_q_tv_star_s3"
     assert cfg.group_name == "newsvendor_coupled_q_tv_star"  # seeds of one config share a group
+
+
+def test_resumable_backends_are_those_that_checkpoint():
+    from netpg_torchrl.runs.backends import BACKEND_TYPES
+    from netpg_torchrl.runs.config import RESUMABLE_BACKENDS
+
+    assert set(RESUMABLE_BACKENDS) == {n for n, c in BACKEND_TYPES.items() if c.supports_checkpoint}
+
+
+@pytest.mark.parametrize(
+    "content, match",
+    [
+        (None, r"--config .*missing.yaml: no such file"),
+        ("netpg: [1, 2\n", r"--config .*c.yaml: cannot parse"),
+        ("- 1\n- 2\n", "must hold a mapping, got list"),
+        ("estimater: td\n", "unknown field 'estimater'"),
+        ("gamma: 2.0\n", "gamma=2.0 must lie in the open interval"),
+        (b"\xff\xfe\x00", r"--config .*c.yaml: cannot read it"),
+    ],
+)
+def test_config_file_errors_exit_2_with_one_line(tmp_path, capsys, content, match):
+    import re
+
+    path = tmp_path / ("missing.yaml" if content is None else "c.yaml")
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    elif content is not None:
+        path.write_text(content)
+    with pytest.raises(SystemExit) as info:
+        parse_args(["--config", str(path)])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "Traceback" not in err
+    (line,) = [line for line in err.splitlines() if ": error: " in line]
+    assert re.search(match, line), err
+    with pytest.raises(SystemExit):  # a directory is not a config file either
+        parse_args(["--config", str(tmp_path)])
+    assert "is a directory, not a file" in capsys.readouterr().err
+
+
+def test_help_documents_overwrite_and_resume():
+    text = " ".join(build_parser().format_help().split())
+    assert "--overwrite" in text and "deleting them first" in text
+    assert "continue from <output_dir>/checkpoint.pt with the config saved there" in text
+    assert "_fused before _s<seed>" in text

@@ -38,8 +38,13 @@ def test_help_lists_the_options(capsys):
 
 
 def test_example_runs_end_to_end(tmp_path):
+    """... with an empty HOME: W&B writes nothing outside the run directory, prints little."""
     out = tmp_path / "run"
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    home = tmp_path / "home"
+    home.mkdir()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_")}
+    env.update(HOME=str(home), WANDB_MODE="offline", MPLCONFIGDIR=str(tmp_path / "mpl"))
+    env.pop("XDG_CACHE_HOME", None)
     proc = subprocess.run(
         [sys.executable, str(EXAMPLE), "--iterations", "3", "--replications", "2"]
         + ["--output-dir", str(out), "--seed", "1"],
@@ -71,5 +76,34 @@ def test_example_runs_end_to_end(tmp_path):
     runs = list((out / "wandb").glob("offline-run-*"))
     assert len(runs) == 1  # one W&B run per configuration, offline by default
     history = read_wandb_offline_run(runs[0]).history
-    assert [h["reward/step"] for h in history] == [1, 2, 3]
+    assert [h["iteration"] for h in history] == [1, 2, 3]
     assert "reward -" not in proc.stdout and "reward (replication mean" in proc.stdout
+    # wandb-core's logs (~/.cache/wandb/logs by default) are inside the run directory
+    assert list((out / "wandb" / "cache").rglob("core-debug-*.log"))
+    assert not [p for p in home.rglob("*") if "wandb" in str(p)], list(home.rglob("*"))
+    # quiet W&B: no sparkline history/summary; the whole output stays short
+    text = proc.stdout + proc.stderr
+    assert "Run history" not in text and "Run summary" not in text
+    wandb_lines = [line for line in text.splitlines() if line.startswith("wandb:")]
+    assert len(wandb_lines) <= 3, wandb_lines  # the offline notice and where the run is
+    assert f"wandb sync {out}/wandb/offline-run-*-{runs[0].name.rpartition('-')[2]}" in text
+
+
+@pytest.mark.parametrize("case", ["file", "used"])
+def test_run_setup_errors_exit_2_with_one_line(tmp_path, capsys, case):
+    out = tmp_path / "out"
+    if case == "file":
+        out.write_text("not a directory")
+    else:
+        out.mkdir()
+        (out / "metrics.csv").write_text("iteration\n")
+    args = ["--iterations", "1", "--replications", "1", "--logger", "none", "--no-progress"]
+    code = _load_example().main([*args, "--output-dir", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "Traceback" not in err
+    (line,) = err.strip().splitlines()
+    assert (
+        line.startswith("newsvendor_netpg.py: error: --output-dir")
+        or ": error: --output-dir" in line
+    )
+    assert ("names a file" if case == "file" else "--overwrite") in line

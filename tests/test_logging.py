@@ -12,6 +12,7 @@ from tensordict import TensorDict
 
 from netpg_torchrl.runs.config import ExperimentConfig, NetPGConfig, RunConfig
 from netpg_torchrl.runs.experiment import run_experiment
+from netpg_torchrl.runs.loggers import logged_values, truncate_csv_logs
 from netpg_torchrl.runs.logging import (
     ci_band,
     ema,
@@ -78,11 +79,15 @@ def test_wandb_offline_run_reads_back(tmp_path):
     assert run.config["run"]["wandb_group"] == "sweep-A"
     assert len(run.history) == 3
     for t, row in enumerate(run.history):
-        expected = summarize(result.metrics[t])
+        expected = logged_values(summarize(result.metrics[t]), ("alpha", "env_steps"))
+        metrics = {k: v for k, v in row.items() if not k.startswith("_")}
+        assert set(metrics) == {*expected, "iteration"}  # no TorchRL `*/step` keys
         for key, value in expected.items():
             assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-12), key
-        assert row["reward/step"] == t + 1  # TorchRL's per-prefix step = iteration
-    assert run.summary["final/reward/mean"] == pytest.approx(run.history[-1]["reward/mean"])
+        assert row["iteration"] == t + 1  # the x-axis of every chart
+    assert not any(k.endswith("/step") for k in run.summary)
+    assert "alpha/ci_low" not in run.summary and "alpha" in run.summary  # no constant band
+    assert run.summary["reward/mean"] == pytest.approx(run.history[-1]["reward/mean"])
 
     # The CSV logger wrote one file per summary series, the results one row per iteration.
     scalars = result.files["csv_logs"] / "scalars"
@@ -143,3 +148,30 @@ def test_plot_ema_band_draws_the_ema_mean_and_band():
     assert list(line.get_xdata()) == list(range(5, 17)) and line.get_label() == "m"
     assert line.get_ydata().tolist() == pytest.approx(means, abs=1e-12)
     assert len(ax.collections) == 1  # the 95% band
+
+
+def test_logged_values_collapse_shared_metrics():
+    summary = {"alpha/mean": 0.1, "alpha/ci_low": 0.1, "alpha/ci_high": 0.1, "reward/mean": -1.0}
+    summary.update({"reward/ci_low": -1.5, "reward/ci_high": -0.5})
+    assert logged_values(summary) == {
+        "alpha": 0.1,
+        "reward/mean": -1.0,
+        "reward/ci_low": -1.5,
+        "reward/ci_high": -0.5,
+    }
+    assert logged_values(summary, ()) == summary
+
+
+def test_truncate_csv_logs_keeps_the_resumed_prefix(tmp_path):
+    path = tmp_path / "scalars" / "reward" / "mean.csv"
+    path.parent.mkdir(parents=True)
+    path.write_text("".join(f"{t},{-t / 10}\n" for t in range(1, 6)))
+    truncate_csv_logs(tmp_path, 3)
+    assert path.read_text().splitlines() == ["1,-0.1", "2,-0.2", "3,-0.3"]
+
+
+def test_backends_declare_their_shared_metrics():
+    from netpg_torchrl.runs.backends import BACKEND_TYPES
+
+    assert BACKEND_TYPES["torchrl"].shared_metrics == ("alpha", "env_steps")
+    assert BACKEND_TYPES["fused"].shared_metrics == ("alpha",)  # env steps differ per run

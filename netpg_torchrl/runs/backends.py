@@ -12,7 +12,9 @@ engine lives here, once (:data:`BUILDERS`):
   ``advance``, checkpoints and ``--resume`` bit-identically.
 * ``"fused"`` -- :class:`FusedBackend` around
   :class:`~netpg_torchrl.fused.engine.FusedNewsvendorNetPG`; the whole run in one
-  ``advance`` (see the class for why), no checkpoints.
+  ``advance`` (see the class for why), no checkpoints; :meth:`~Backend.request_stop`
+  (Ctrl-C/SIGTERM) ends that call early, keeping the iterations every replication
+  finished.
 """
 
 from __future__ import annotations
@@ -73,6 +75,8 @@ class Backend(Protocol):
     reports_progress: ClassVar[bool]
     """whether ``advance(..., progress=True)`` shows a progress bar of its own (the
     run loop then shows none)."""
+    shared_metrics: ClassVar[tuple[str, ...]]
+    """the metrics that are one value for all replications (logged without a 95% band)."""
     iteration: int
     """completed iterations."""
     trainer: Any
@@ -93,6 +97,12 @@ class Backend(Protocol):
 
     def summary(self) -> str | None:
         """One line for the log after the run (or ``None``)."""
+        ...
+
+    def request_stop(self) -> None:
+        """Ask a running ``advance`` to return early, at the next iteration boundary it can
+        (called from the SIGINT/SIGTERM handler; a backend whose ``advance`` is one
+        iteration does nothing)."""
         ...
 
 
@@ -160,6 +170,8 @@ class TorchRLBackend:
     name: ClassVar[str] = "torchrl"
     supports_checkpoint: ClassVar[bool] = True
     reports_progress: ClassVar[bool] = False
+    #: the step size is a schedule; the collector counts env steps over the whole batch
+    shared_metrics: ClassVar[tuple[str, ...]] = ("alpha", "env_steps")
 
     def __init__(self, cfg: NetPGConfig):
         self.trainer = BUILDERS[self.name](cfg)
@@ -186,6 +198,9 @@ class TorchRLBackend:
     def summary(self) -> str | None:
         return None
 
+    def request_stop(self) -> None:
+        """Nothing to do: :meth:`advance` is one iteration, the run loop stops after it."""
+
 
 class FusedBackend:
     """The fused engine; :meth:`advance` runs every iteration asked for in one call.
@@ -199,30 +214,69 @@ class FusedBackend:
     iterations): only the whole run in one call is the run. That also means no common iteration boundary to checkpoint at:
     ``supports_checkpoint`` is false, ``--resume`` and ``checkpoint_every`` are for
     the ``torchrl`` backend. The run loop still checks and logs every iteration.
+
+    Interrupting it (:meth:`request_stop`, on Ctrl-C/SIGTERM) keeps the iterations
+    done so far: the run loop writes their metrics and plot. Resuming them is not
+    offered: the continued run would draw its randomness in another order than an
+    uninterrupted one (see above), so it would not be the same run.
     """
 
     name: ClassVar[str] = "fused"
     supports_checkpoint: ClassVar[bool] = False
     reports_progress: ClassVar[bool] = True
+    #: the step size is a schedule (env steps are counted per replication here)
+    shared_metrics: ClassVar[tuple[str, ...]] = ("alpha",)
     #: why ``--resume`` is refused (the error the run loop raises).
     no_resume: ClassVar[str] = (
-        "backend='fused' runs to completion in one call and keeps no checkpoint; "
-        "use --backend torchrl to checkpoint and --resume."
+        "backend='fused' runs to completion in one call and keeps no checkpoint, so there "
+        "is nothing to resume; use --backend torchrl to checkpoint and --resume, or start "
+        "the fused run again with --overwrite."
     )
 
     def __init__(self, cfg: NetPGConfig):
         self.trainer = BUILDERS[self.name](cfg)
         self.iteration = 0
+        self.stopped_early = False
+        """whether the last :meth:`advance` ended early on :meth:`request_stop`."""
+        self._it_at_stop: torch.Tensor | None = None
 
     @property
     def engine(self):
         return self.trainer
 
     def advance(self, n: int, *, progress: bool = False) -> TensorDictBase:
-        """All ``n`` iterations at once, ``[n, R]`` (the engine's one run spec)."""
+        """All ``n`` iterations at once, ``[n, R]`` (the engine's one run spec).
+
+        After :meth:`request_stop` it returns the first ``k < n`` iterations (``k`` may
+        be 0): those every replication had finished when the stop was asked for. They
+        are exactly the first ``k`` iterations of the uninterrupted run. (The
+        iterations finished after it ran with fewer jobs beside them in the engine's
+        queue, so their numbers are not the uninterrupted run's: they are dropped.)
+        """
+        first = self.trainer.it.clone()
+        self._it_at_stop = None
         metrics = self.trainer.run(_check_n(n), progress=progress)[:, 0]  # [n, C=1, R] -> [n, R]
-        self.iteration += n
-        return metrics
+        done = n
+        if self._it_at_stop is not None:
+            done = max(0, min(int((self._it_at_stop - first).min()), n))
+        self.stopped_early = done < n
+        self.iteration += done
+        return metrics[:done] if self.stopped_early else metrics
+
+    def request_stop(self) -> None:
+        """Let every replication finish the iteration it is in, then end ``engine.run``.
+
+        The engine runs its replications asynchronously up to a per-run target
+        iteration (``engine._target``, set by ``run``); lowering the target to the
+        iterations already done makes ``run`` return as soon as the iterations in
+        flight are finished. Nothing else changes, so a run that is not interrupted
+        is the same as before, number for number.
+        """
+        it = self.trainer.it.clone()
+        if self._it_at_stop is None:
+            self._it_at_stop = it
+        if getattr(self.trainer, "_target", None) is not None:
+            self.trainer._target = torch.minimum(self.trainer._target, it)
 
     def guard_tensors(self, metrics: TensorDictBase) -> dict[str, torch.Tensor | None]:
         # As the fused branch checked before: every metric of every iteration. The engine's

@@ -21,12 +21,14 @@ from __future__ import annotations
 import os
 import signal
 import threading
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+
+from netpg_torchrl.runs.config import RunSetupError
 
 __all__ = [
     "CHECKPOINT_NAME",
@@ -44,8 +46,9 @@ _FORMAT = "netpg_torchrl.checkpoint"
 _VERSION = 1
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be used: missing, corrupt, or from another configuration."""
+class CheckpointError(RunSetupError):
+    """A checkpoint that cannot be used: missing, corrupt, from another configuration, or
+    one that already went further than the iterations asked for (a ``ValueError``)."""
 
 
 def _metrics_to_dict(metrics: TensorDictBase | None) -> dict[str, torch.Tensor]:
@@ -167,13 +170,21 @@ class GracefulInterrupt:
     """Context manager: SIGINT/SIGTERM set :attr:`signum` instead of killing the loop.
 
     The training loop polls :attr:`requested` after each iteration, saves a
-    checkpoint and returns. A second SIGINT raises :class:`KeyboardInterrupt` at
-    once (the usual escape hatch). Outside the main thread it does nothing, as
-    Python only delivers signals there.
+    checkpoint and returns. ``on_signal()`` (optional) is called from the handler
+    too, e.g. to make a long-running call return early
+    (:meth:`~netpg_torchrl.runs.backends.FusedBackend.request_stop`). A second
+    SIGINT raises :class:`KeyboardInterrupt` at once (the usual escape hatch).
+    Outside the main thread it does nothing, as Python only delivers signals there.
     """
 
-    def __init__(self, signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM)):
+    def __init__(
+        self,
+        signals: Iterable[int] = (signal.SIGINT, signal.SIGTERM),
+        *,
+        on_signal: Callable[[], None] | None = None,
+    ):
         self.signals = tuple(signals)
+        self.on_signal = on_signal
         self.signum: int | None = None
         self._old: dict[int, Any] = {}
 
@@ -185,6 +196,8 @@ class GracefulInterrupt:
         if self.signum is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt
         self.signum = signum
+        if self.on_signal is not None:
+            self.on_signal()
 
     def __enter__(self) -> GracefulInterrupt:
         if threading.current_thread() is threading.main_thread():

@@ -15,6 +15,24 @@ overlap). Precedence is defaults < ``--config`` file < command-line flags.
 
 Every field carries an attribute docstring (the string literal under it); they
 are the ``--help`` texts, so the documentation and the CLI cannot drift apart.
+
+Run names and directories. A run is named
+``newsvendor_<policy>_<estimator>_<topology>[_fused]_s<seed>`` (the ``torchrl``
+backend keeps the name it always had; a ``fused`` run gets ``_fused``, so the two
+backends never share ``runs/<name>``). A *new* run refuses a directory that
+already holds results (config, metrics, checkpoint, CSV/W&B logs) unless
+``--overwrite`` is given, which first deletes exactly those entries (see
+:data:`~netpg_torchrl.runs.experiment.RESULT_ENTRIES`); results of two runs are
+never mixed in one directory.
+
+Resuming. ``--resume --output-dir runs/<name>`` restores the configuration saved
+in the checkpoint by itself (:func:`resume_config`). Flags given with it may only
+change what is safe to change (:data:`RESUME_SAFE`: ``--iterations``, which then
+means "continue up to", and the output, logging, checkpoint and progress options);
+any other flag that differs from the saved config is an error naming it.
+
+Errors in flags, ``--config`` files and ``--resume`` exit with status 2 and a
+one-line message, as argparse does (:func:`parse_args`).
 """
 
 from __future__ import annotations
@@ -47,18 +65,24 @@ __all__ = [
     "BACKENDS",
     "GAME_FIELDS",
     "LOGGERS",
+    "RESUME_SAFE",
     "ExperimentConfig",
     "NetPGConfig",
     "RunConfig",
+    "RunSetupError",
     "build_parser",
     "load_config_file",
     "parse_args",
+    "resume_config",
 ]
 
 #: Training engines :func:`~netpg_torchrl.runs.experiment.run_experiment` can build.
 #: Adding one: append its name here, and its builder and backend class to
 #: ``BUILDERS`` and ``BACKEND_TYPES`` in :mod:`netpg_torchrl.runs.backends`.
 BACKENDS: tuple[str, ...] = ("torchrl", "fused")
+#: The backends that checkpoint, so that ``--resume`` restores their saved config
+#: (``supports_checkpoint`` in :mod:`netpg_torchrl.runs.backends`; a test keeps them in sync).
+RESUMABLE_BACKENDS: tuple[str, ...] = ("torchrl",)
 #: Logger names accepted by :attr:`RunConfig.logger`.
 LOGGERS: tuple[str, ...] = ("wandb", "csv", "tensorboard", "none")
 #: The topologies :func:`make_newsvendor_netpg` can build. ``"erdos_renyi"`` needs a
@@ -72,6 +96,31 @@ _BELIEF_INITS = ("exact", "noisy", "independent", "zeros")
 
 Backend = Literal["torchrl", "fused"]
 LoggerName = Literal["wandb", "csv", "tensorboard", "none"]
+
+#: The :class:`RunConfig` fields that ``--resume`` lets a flag change: they decide
+#: how far the run goes and where and how it is reported, never its numbers.
+#: ``exp_name``, ``wandb_project``/``wandb_group`` and ``backend`` name or make the
+#: run, so they stay as saved.
+RESUME_SAFE: frozenset[str] = frozenset(
+    {
+        "n_iterations",
+        "output_dir",
+        "logger",
+        "wandb_mode",
+        "checkpoint_every",
+        "progress",
+        "plot",
+        "resume",
+        "overwrite",
+    }
+)
+class RunSetupError(ValueError):
+    """A run that cannot start as configured: a bad output directory, a directory that
+    already holds another run's results, a resume that cannot be done.
+
+    The example's ``main`` turns it into exit status 2 with a one-line message, like
+    an argparse error.
+    """
 
 
 def _check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
@@ -94,6 +143,16 @@ def _check_real(name: str, value: Any) -> float:
     if not math.isfinite(value):
         raise ValueError(f"{name} must be finite, got {name}={value}.")
     return value
+
+
+def _check_plain_name(name: str, value: str) -> None:
+    """A name used as one path component: no separators, not ``.``/``..``."""
+    seps = {"/", "\\", os.sep} | ({os.altsep} if os.altsep else set())
+    if any(sep in value for sep in seps) or value in (".", ".."):
+        raise ValueError(
+            f"{name}={value!r} must be a plain name (it names a directory inside the runs "
+            "directory): no '/', '\\' or '..'. To write elsewhere, pass --output-dir instead."
+        )
 
 
 def _check_bool(name: str, value: Any) -> bool:
@@ -207,7 +266,9 @@ class RunConfig:
     checkpoint_every: int = 100
     """save a checkpoint every K iterations (0: only at the end and on SIGINT/SIGTERM)."""
     resume: bool = False
-    """continue from <output_dir>/checkpoint.pt (the NetPG config must match)."""
+    """continue from <output_dir>/checkpoint.pt with the config saved there; flags may only change the iterations (continue up to), output, logging and progress options."""
+    overwrite: bool = False
+    """start a new run in an output_dir that holds results, deleting them first (config, metrics, checkpoints, csv/, wandb/, tensorboard/); without it such a run is refused."""
     backend: Backend = "torchrl"
     """training engine: 'torchrl' (the TorchRL components: checkpoint/resume) or 'fused' (the fast asynchronous engine, newsvendor only; runs in one go, no checkpoints)."""
     progress: bool = True
@@ -215,7 +276,7 @@ class RunConfig:
     plot: bool = True
     """write metrics.png (reward, gradient norm, belief error with 95% bands)."""
     exp_name: str | None = None
-    """run name (default: newsvendor_<policy>_<estimator>_<topology>_s<seed>)."""
+    """run name, a plain name without '/' or '..' (default: newsvendor_<policy>_<estimator>_<topology>_s<seed>, with _fused before _s<seed> for the fused backend)."""
 
     def __post_init__(self) -> None:
         self.n_iterations = _check_int("n_iterations", self.n_iterations, 1)
@@ -241,8 +302,16 @@ class RunConfig:
             raise ValueError(
                 f"wandb_project must be a non-empty string, got {self.wandb_project!r}."
             )
+        if self.exp_name is not None:
+            _check_plain_name("exp_name", self.exp_name)
         self.checkpoint_every = _check_int("checkpoint_every", self.checkpoint_every, 0)
         self.resume = _check_bool("resume", self.resume)
+        self.overwrite = _check_bool("overwrite", self.overwrite)
+        if self.resume and self.overwrite:
+            raise ValueError(
+                "resume=True and overwrite=True contradict each other: --resume continues the "
+                "run in output_dir, --overwrite deletes it. Pass only one."
+            )
         _check_choice("backend", self.backend, BACKENDS)
         self.progress = _check_bool("progress", self.progress)
         self.plot = _check_bool("plot", self.plot)
@@ -269,18 +338,25 @@ class ExperimentConfig:
             raise TypeError("ExperimentConfig takes a NetPGConfig and a RunConfig (or dicts).")
 
     @property
+    def config_name(self) -> str:
+        """The configuration's name without the seed:
+        ``newsvendor_<policy>_<estimator>_<topology>``, plus ``_fused`` for the fused
+        backend (whose numbers differ from the torchrl ones, so the two never share a
+        run directory or W&B group)."""
+        c = self.netpg
+        topo = c.topology if c.policy == "coupled" else "none"
+        suffix = "" if self.run.backend == "torchrl" else f"_{self.run.backend}"
+        return f"newsvendor_{c.policy}_{c.estimator}_{topo}{suffix}"
+
+    @property
     def exp_name(self) -> str:
-        """``run.exp_name``, or one derived from the NetPG config."""
-        return self.run.exp_name or f"{self.group_name}_s{self.netpg.seed}"
+        """``run.exp_name``, or :attr:`config_name` with the seed (``..._s0``)."""
+        return self.run.exp_name or f"{self.config_name}_s{self.netpg.seed}"
 
     @property
     def group_name(self) -> str:
-        """``run.wandb_group``, or the configuration's name without the seed."""
-        if self.run.wandb_group:
-            return self.run.wandb_group
-        c = self.netpg
-        topo = c.topology if c.policy == "coupled" else "none"
-        return f"newsvendor_{c.policy}_{c.estimator}_{topo}"
+        """``run.wandb_group``, or :attr:`config_name` (the seeds of one configuration)."""
+        return self.run.wandb_group or self.config_name
 
     @property
     def output_dir(self) -> Path:
@@ -349,8 +425,12 @@ def load_config_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
     """Read a YAML (``.yaml``/``.yml``) or JSON file into ``{"netpg": {...}, "run": {...}}``."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"--config {path}: no such file.")
-    text = path.read_text()
+        what = "is a directory, not a file" if path.is_dir() else "no such file"
+        raise FileNotFoundError(f"--config {path}: {what}.")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"--config {path}: cannot read it ({err}).") from err
     try:
         data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
     except (json.JSONDecodeError, yaml.YAMLError) as err:
@@ -437,24 +517,112 @@ def build_parser(
     return parser
 
 
+def _saved_backend(directory: Path) -> str | None:
+    """The backend recorded in ``directory/config.json`` (``None`` if unreadable)."""
+    try:
+        return json.loads((directory / "config.json").read_text())["run"]["backend"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def resume_config(
+    output_dir: str | os.PathLike, given: Mapping[str, Mapping[str, Any]] | None = None
+) -> ExperimentConfig:
+    """The config to resume ``<output_dir>/checkpoint.pt`` with: the one saved there.
+
+    ``given`` (``{"netpg": {...}, "run": {...}}``) holds what the user set explicitly
+    (flags, a ``--config`` file). Fields of :data:`RESUME_SAFE` replace the saved
+    values (``n_iterations`` is the total to continue up to); any other field must
+    equal the saved value, else a :class:`RunSetupError` names every one that
+    differs. Raises :class:`~netpg_torchrl.runs.checkpoint.CheckpointError` (a
+    ``RunSetupError``) if the checkpoint is missing, unreadable or of another version.
+    """
+    from netpg_torchrl.runs.checkpoint import CHECKPOINT_NAME, CheckpointError, load_checkpoint
+
+    directory = Path(output_dir)
+    path = directory / CHECKPOINT_NAME
+    try:
+        saved = load_checkpoint(path).get("config") or {}
+    except CheckpointError:
+        backend = _saved_backend(directory)
+        if not path.exists() and backend not in (None, *RESUMABLE_BACKENDS):
+            raise CheckpointError(
+                f"the run in {directory} used backend={backend!r}, which keeps no checkpoint: "
+                "nothing to resume. Start it again with --overwrite, or use --backend torchrl "
+                "to be able to resume."
+            ) from None
+        raise
+    try:
+        sections = _split_sections(saved, source=f"the config saved in {path}")
+        sections["run"].update(output_dir=str(directory), resume=True, overwrite=False)
+        base = ExperimentConfig(NetPGConfig(**sections["netpg"]), RunConfig(**sections["run"]))
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(
+            f"{path} holds a config this version cannot use ({err}); start a new run in "
+            "another --output-dir."
+        ) from err
+    given = {sec: dict(v) for sec, v in (given or {}).items()}
+    safe = {k: v for k, v in given.get("run", {}).items() if k in RESUME_SAFE}
+    merged = {"netpg": dict(sections["netpg"]), "run": {**sections["run"], **safe}}
+    merged["run"].update(output_dir=str(directory), resume=True, overwrite=False)
+    cfg = ExperimentConfig(NetPGConfig(**merged["netpg"]), RunConfig(**merged["run"]))
+    # Normalise the given values through the dataclasses (2 == 2.0, 'csv' == ['csv']).
+    probe_run = {**sections["run"], **given.get("run", {})}
+    probe_run.update(resume=True, overwrite=False)
+    probe = ExperimentConfig(
+        NetPGConfig(**{**sections["netpg"], **given.get("netpg", {})}), RunConfig(**probe_run)
+    ).to_dict()
+    was = base.to_dict()
+    diffs = []
+    for sec in ("netpg", "run"):
+        for key in given.get(sec, {}):
+            if key in RESUME_SAFE or probe[sec][key] == was[sec][key]:
+                continue
+            diffs.append(
+                f"--{key.replace('_', '-')} {probe[sec][key]!r} (saved: {was[sec][key]!r})"
+            )
+    if diffs:
+        raise RunSetupError(
+            f"--resume continues the run saved in {path} with its own config, but "
+            f"{'; '.join(diffs)} differ from it. Drop these flags to resume, or start a new "
+            "run in another --output-dir. Only the iterations (continue up to), output, "
+            "logging and progress options may change on resume."
+        )
+    return cfg
+
+
 def parse_args(
     argv: Sequence[str] | None = None,
     *,
     defaults: Mapping[str, Any] | None = None,
     description: str | None = None,
 ) -> ExperimentConfig:
-    """The effective config: ``defaults`` < ``--config`` file < command-line flags."""
+    """The effective config: ``defaults`` < ``--config`` file < command-line flags.
+
+    With ``--resume`` the config saved in the checkpoint replaces the defaults and
+    the file (:func:`resume_config`). Every error -- a bad flag or field, an
+    unreadable or invalid ``--config`` file, a missing, corrupt or incompatible
+    checkpoint -- exits with status 2 and a one-line message (``parser.error``).
+    """
     parser = build_parser(description=description, defaults=defaults)
     ns = vars(parser.parse_args(argv))
     file = ns.pop("config")
-    merged = _split_sections(dict(defaults or {}), source="defaults")
-    if file is not None:
-        for sec, values in load_config_file(file).items():
-            merged[sec].update(values)
-    for sec, values in _split_sections(ns, source="command line").items():
-        merged[sec].update(values)
     try:
-        return ExperimentConfig(NetPGConfig(**merged["netpg"]), RunConfig(**merged["run"]))
-    except ValueError as err:
-        parser.error(str(err))
+        given = _split_sections({}, source="command line")
+        if file is not None:
+            for sec, values in load_config_file(file).items():
+                given[sec].update(values)
+        for sec, values in _split_sections(ns, source="command line").items():
+            given[sec].update(values)
+        merged = _split_sections(dict(defaults or {}), source="defaults")
+        for sec, values in given.items():
+            merged[sec].update(values)
+        cfg = ExperimentConfig(NetPGConfig(**merged["netpg"]), RunConfig(**merged["run"]))
+        resumable = cfg.run.backend in RESUMABLE_BACKENDS
+        if cfg.run.resume and (resumable or (cfg.output_dir / "checkpoint.pt").exists()):
+            # (--backend fused --resume without a checkpoint: run_experiment says why not)
+            cfg = resume_config(cfg.output_dir, given)
+    except (OSError, ValueError) as err:  # RunSetupError and CheckpointError are ValueErrors
+        parser.error(" ".join(str(err).split()))
         raise  # unreachable: parser.error exits
+    return cfg
