@@ -32,7 +32,12 @@ from netpg_torchrl.modules import (
     mellowmax,
     mellowmax_others,
 )
-from netpg_torchrl.objectives import LearnedBaseline, NetPGLoss, PolynomialDecay
+from netpg_torchrl.objectives import (
+    LearnedBaseline,
+    LearnedBaselineLoss,
+    NetPGLoss,
+    PolynomialDecay,
+)
 from netpg_torchrl.runs import run_experiment
 from netpg_torchrl.trainers import NetPGTrainer, make_dropin_netpg, make_newsvendor_netpg
 from netpg_torchrl.transforms import ConsensusTransform, belief_error, consensus_mix
@@ -50,6 +55,7 @@ __all__ = [
     "FusedRunSpec",
     "InventoryLinearFeatures",
     "LearnedBaseline",
+    "LearnedBaselineLoss",
     "MLPFeatures",
     "NetPGLoss",
     "NetPGTrainer",

@@ -22,11 +22,14 @@ from netpg_torchrl.functional.metrics import (
 )
 from netpg_torchrl.functional.policy import (
     EXP_FLOOR,
+    coupled_logits,
     floored_logsumexp,
     floored_softmax,
     mellowmax,
     mellowmax_others,
     others_index,
+    own_coupled_logits,
+    own_mellowmax_others,
 )
 from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
 from netpg_torchrl.functional.schedule import check_beta, step_size
@@ -37,6 +40,9 @@ __all__ = [
     "belief_error_from_sq",
     "belief_sq_distance",
     "check_beta",
+    "coupled_logits",
+    "own_coupled_logits",
+    "own_mellowmax_others",
     "mean_holder_norm",
     "step_size",
     "ESTIMATORS",

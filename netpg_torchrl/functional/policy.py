@@ -1,5 +1,6 @@
-"""The mellowmax operator of Asadi & Littman (2017), as used in eq. ``eq_policy``.
+"""Eq. ``eq_policy``: the mellowmax operator, the coupled logits, and floored exp helpers.
 
+The mellowmax operator of Asadi & Littman (2017):
 ``mellowmax_{j in S}(x_j) = log( (1/|S|) sum_{j in S} exp(x_j) )``, a smooth
 stand-in for ``max``. The seed paper's coupled policy subtracts, for agent ``n``,
 the mellowmax over the *other* agents ``j != n`` with the normalisation

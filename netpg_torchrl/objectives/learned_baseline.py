@@ -5,8 +5,13 @@ rollouts from the saved state ``s_T1``, i.e. an env with reset-to-state. Without
 it, Lemma ``lem_pg_def`` still allows any baseline that does not depend on the
 joint action: ``hat R_i = hat Q_i(s_T1, a_T1) - b_i(s_T1)`` leaves the estimate's
 mean unchanged because ``E[b_i(s) grad log Pi(a | s) | s] = b_i(s) grad 1 = 0``
-(eq. ``eq_baseline_0``). (The mean is ``nabla_i u_i`` when the beliefs are exact,
-Lemma ``lem_unb``; the baseline adds no bias either way.)
+(eq. ``eq_baseline_0``). That identity needs the actions to be drawn from the policy
+that is scored, so it holds when the beliefs are exact (and the mean is then
+``nabla_i u_i``, Lemma ``lem_unb``). With inexact beliefs agent ``n`` acts with its own
+view ``hat theta^n`` while holder ``i`` scores with ``hat theta^i``:
+``E_{a_n ~ pi_n(hat theta^n)} grad log pi_n(a_n; hat theta^i) != 0`` for ``n != i``, so
+the baseline (like the advantage and TD baselines) changes the mean; the bias vanishes
+as the belief errors do (README, "What the estimator estimates").
 
 Two pieces, as in TorchRL's actor-critic losses:
 
