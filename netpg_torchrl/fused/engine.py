@@ -522,6 +522,22 @@ class FusedNewsvendorNetPG:
         """The copies in the standard layout ``[B, N_holder, N_owner, K, 2]``."""
         return self.theta.permute(4, 0, 1, 2, 3)
 
+    def request_stop(self) -> torch.Tensor:
+        """Ask a :meth:`run` in progress to return once every run ends its current iteration.
+
+        Safe to call from a signal handler. Lowers each run's target to the iterations it
+        has finished, so ``run`` returns after the iterations in flight are done (their
+        rows are filled, later rows stay zero). Returns the finished iterations per run
+        ``[B]`` at the time of the call. Iterations finished *after* the call ran with
+        fewer jobs beside them in the queue than an uninterrupted run would have had, so
+        only the rows before the returned counts equal an uninterrupted run's.
+        """
+        it = self.it.clone()
+        target = getattr(self, "_target", None)
+        if target is not None:
+            self._target = torch.minimum(target, it)
+        return it
+
     def run(self, n_iterations: int, *, progress: bool = False) -> TensorDict:
         """Runs every run for ``n_iterations`` more iterations, each from a fresh episode.
 

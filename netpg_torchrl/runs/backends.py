@@ -266,17 +266,14 @@ class FusedBackend:
     def request_stop(self) -> None:
         """Let every replication finish the iteration it is in, then end ``engine.run``.
 
-        The engine runs its replications asynchronously up to a per-run target
-        iteration (``engine._target``, set by ``run``); lowering the target to the
-        iterations already done makes ``run`` return as soon as the iterations in
-        flight are finished. Nothing else changes, so a run that is not interrupted
-        is the same as before, number for number.
+        :meth:`FusedNewsvendorNetPG.request_stop` lowers the engine's per-run target
+        iteration to the iterations already done, so ``run`` returns as soon as the
+        iterations in flight are finished. Nothing else changes, so a run that is not
+        interrupted is the same as before, number for number.
         """
-        it = self.trainer.it.clone()
+        it = self.trainer.request_stop()
         if self._it_at_stop is None:
             self._it_at_stop = it
-        if getattr(self.trainer, "_target", None) is not None:
-            self.trainer._target = torch.minimum(self.trainer._target, it)
 
     def guard_tensors(self, metrics: TensorDictBase) -> dict[str, torch.Tensor | None]:
         # As the fused branch checked before: every metric of every iteration. The engine's
