@@ -3,6 +3,7 @@
     python benchmarks/compare_baselines.py                 # full run (~15 min on 2 loaded cores)
     python benchmarks/compare_baselines.py --quick         # seconds; used by the test suite
     python benchmarks/compare_baselines.py --pilot         # the alpha0 / PPO-config pilot
+    python benchmarks/compare_baselines.py --replot        # redraw PNGs + results.md from results.json
 
 Algorithms
 ----------
@@ -52,11 +53,16 @@ Runs, seeds, budgets, CIs
   ``max(steps / step budget, cpu / cpu cap)``.
 * Curves and the final numbers: mean over seeds, 95% CI = mean +- t_{0.975, n-1} s/sqrt(n)
   (Student t: with 3 seeds the normal 1.96 would be far too narrow).
+* Figures: every seed's curve (thin) and the mean over seeds (thick). The CI band is drawn
+  only with at least ``MIN_SEEDS_FOR_BAND`` (5) seeds, clipped at the exact optimum where
+  there is one: with 3 seeds the t-band of a bimodal algorithm (Ind: one seed learns, two
+  stall) covers the panel and rises above the optimum. The final CIs are in the tables.
 * Wall-clock and CPU seconds of training are both reported and plotted: the machine is
   shared, so wall-clock depends on its load (jobs run ``--workers`` at a time).
 
-Outputs in ``--out``: ``newsvendor.png``, ``balance.png`` (team value vs env steps and vs
-wall-clock), ``results.json``, ``results.md``.
+Outputs in ``--out``: ``newsvendor.png``, ``balance.png`` (team value vs env steps, vs
+wall-clock and vs CPU time), ``results.json``, ``results.md``. ``--replot`` redraws the
+figures and ``results.md`` from ``results.json`` alone (nothing is run).
 
 Code: this script is the CLI, the quick preset, the pilot and the process pool. The
 runners live in :mod:`netpg_torchrl.runs.comparison`: ``settings`` (the budgets),

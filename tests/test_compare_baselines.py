@@ -92,10 +92,14 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     md = (tmp_path / "results.md").read_text()
     for label in ("NetPG", "Ind", "IPPO", "MAPPO", "uniform random", "optimal permutation"):
         assert label in md, label
-    # --replot redraws from results.json alone
-    (tmp_path / "results.md").unlink()
+    # --replot redraws from results.json alone: the report and the figures
+    pngs = {n: (tmp_path / n).read_bytes() for n in ("newsvendor.png", "balance.png")}
+    for name in ("results.md", *pngs):
+        (tmp_path / name).unlink()
     cb.main(["--replot", "--out", str(tmp_path)])
     assert (tmp_path / "results.md").read_text() == md
+    for name, data in pngs.items():
+        assert (tmp_path / name).read_bytes() == data, name
 
 
 def test_script_keeps_its_old_names(cb):

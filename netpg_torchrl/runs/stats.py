@@ -7,7 +7,18 @@ import math
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["CI_Z", "EMA_RATE", "ci_band", "ema", "seed_ci", "summarize", "t975"]
+__all__ = [
+    "CI_Z",
+    "EMA_RATE",
+    "ci_band",
+    "debiased_ema",
+    "ema",
+    "log_ci_band",
+    "log_scale_band",
+    "seed_ci",
+    "summarize",
+    "t975",
+]
 
 #: Normal quantile of the two-sided 95% band.
 CI_Z = 1.96
@@ -47,6 +58,52 @@ def ema(x: torch.Tensor, rate: float = EMA_RATE) -> torch.Tensor:
         acc = (1.0 - rate) * acc + rate * x[t]
         out[t] = acc
     return out
+
+
+def debiased_ema(x: torch.Tensor, rate: float = EMA_RATE) -> torch.Tensor:
+    """EMA along dim 0 with Adam's warm-up correction: ``m_t = (1-rate) m_{t-1} + rate x_t``
+    from ``m_{-1} = 0``, divided by ``1 - (1-rate)^(t+1)``.
+
+    The normalised exponentially weighted mean of ``x_0..x_t``. Unlike :func:`ema`
+    (``y_0 = x_0``, the paper's smoothing), ``x_0`` keeps no extra weight, so a short
+    run's curve does not lag behind its raw mean (at ``t = 40`` and rate 0.05, :func:`ema`
+    still gives ``x_0`` the weight ``0.95^40 = 0.13``).
+    """
+    if not 0.0 < rate <= 1.0:
+        raise ValueError(f"rate={rate} must lie in (0, 1].")
+    x = x.to(torch.float64)
+    out = torch.empty_like(x)
+    acc = torch.zeros_like(x[0])
+    for t in range(x.shape[0]):
+        acc = (1.0 - rate) * acc + rate * x[t]
+        out[t] = acc / (1.0 - (1.0 - rate) ** (t + 1))
+    return out
+
+
+def log_scale_band(
+    mean: torch.Tensor, low: torch.Tensor, high: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """A symmetric 95% band ``mean -+ h`` of a positive mean, recomputed on the log scale:
+    ``(mean, mean exp(-h/mean), mean exp(h/mean))``.
+
+    The delta method gives ``se(log mean) = se(mean) / mean``, so the interval
+    ``log mean -+ h/mean`` back-transformed is a 95% CI of the same (arithmetic) mean
+    that stays positive and is wider above than below, as the skewed sampling
+    distribution of a positive quantity's mean is. For log axes: a symmetric band of a
+    heavy-tailed positive quantity (a belief error) reaches below 0 and leaves the axis.
+    ``h = (high - low) / 2``, so the input can be :func:`ci_band`'s output or a stored
+    ``mean, ci_low, ci_high``. Where ``mean <= 0`` the band is NaN (not a positive quantity).
+    """
+    mean, low, high = (torch.as_tensor(v, dtype=torch.float64) for v in (mean, low, high))
+    factor = torch.exp((high - low) / 2 / mean)
+    factor = torch.where(mean > 0, factor, torch.full_like(factor, float("nan")))
+    return mean, mean / factor, mean * factor
+
+
+def log_ci_band(x: torch.Tensor, dim: int = -1) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(mean, low, high)`` over ``dim`` for a positive quantity: :func:`ci_band`'s mean with
+    its 95% CI computed on the log scale (:func:`log_scale_band`), positive by construction."""
+    return log_scale_band(*ci_band(x, dim))
 
 
 _T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,

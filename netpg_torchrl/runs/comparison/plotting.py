@@ -1,38 +1,72 @@
-"""The comparison's figure per env: team value vs env steps, wall-clock and CPU time, with CIs."""
+"""The comparison's figure per env: team value vs env steps, wall-clock and CPU time, per seed and mean."""
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
 
-__all__ = ["ALGO_COLOR", "plot_env"]
+__all__ = ["ALGO_COLOR", "MIN_SEEDS_FOR_BAND", "feasible_max", "plot_env"]
 
 ALGO_COLOR = {"netpg": "C0", "ind": "C1", "ippo": "C2", "mappo": "C3"}
 _REF_STYLE = {"random": ("gray", "--"), "optimal": ("k", ":"), "heuristic": ("purple", "-.")}
+#: Fewer seeds than this: no CI band, the seeds' own curves instead. With 3 seeds the
+#: Student-t half-width is 2.48 s (t_{0.975,2} = 4.30 over sqrt(3)): for a bimodal
+#: algorithm (one seed learns, two stall) it spans more than the feasible range.
+MIN_SEEDS_FOR_BAND = 5
+_AXES = (
+    ("env_steps", "environment steps per run"),
+    ("wall_s", "training wall-clock per run [s] (evaluation excluded)"),
+    ("cpu_s", "training CPU time per run [s] (1 thread)"),
+)
 
 
-def plot_env(name: str, env: dict, path: Path) -> None:
-    """Write ``path`` (PNG) from one env of :func:`~.summary.aggregate`'s output."""
-    import matplotlib
+def feasible_max(env: dict) -> float | None:
+    """The largest team value any policy can reach (the exact optimum), where known."""
+    ref = env["references"].get("optimal", {})
+    return ref.get("mean")
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(17, 4.8), sharey=True)
-    for ax, xkey, xlabel in (
-        (axes[0], "env_steps", "environment steps per run"),
-        (axes[1], "wall_s", "training wall-clock per run [s] (evaluation excluded)"),
-        (axes[2], "cpu_s", "training CPU time per run [s] (1 thread)"),
-    ):
+def plot_env(name: str, env: dict, path: Path):
+    """Write ``path`` (PNG) from one env of :func:`~.summary.aggregate`'s output.
+
+    Per algorithm: each seed's curve (thin) and the mean over seeds (thick, markers).
+    A 95% CI band is drawn only with at least :data:`MIN_SEEDS_FOR_BAND` seeds, and
+    clipped at the optimum (a team value cannot exceed it; the note says so). The
+    legend sits below the panels, off the data. Returns the (saved) Figure.
+    """
+    from matplotlib.figure import Figure  # no pyplot: no global backend state
+
+    fig = Figure(figsize=(17, 5.6), layout="constrained")
+    axes = fig.subplots(1, 3, sharey=True)
+    top = feasible_max(env)
+    banded, seeds_only = [], []
+    for ax, (xkey, xlabel) in zip(axes, _AXES):
         for algo, res in env["algorithms"].items():
+            col = ALGO_COLOR.get(algo)
+            for run in res.get("runs", []):
+                pts = run["points"]
+                ax.plot(
+                    [p[xkey] for p in pts],
+                    [p["value"] for p in pts],
+                    color=col,
+                    lw=0.7,
+                    alpha=0.45,
+                )
             c = res["curve"]
             x = [p[xkey] for p in c]
             m = [p["mean"] for p in c]
-            lo = [p["ci_low"] if math.isfinite(p["ci_low"]) else p["mean"] for p in c]
-            hi = [p["ci_high"] if math.isfinite(p["ci_high"]) else p["mean"] for p in c]
-            col = ALGO_COLOR.get(algo)
-            ax.plot(x, m, marker="o", ms=3, color=col, label=f"{res['label']} (n={res['n_seeds']})")
-            ax.fill_between(x, lo, hi, color=col, alpha=0.2)
+            n = res["n_seeds"]
+            ax.plot(
+                x, m, marker="o", ms=3.5, lw=2.0, color=col, label=f"{res['label']}, mean of {n}"
+            )
+            if n >= MIN_SEEDS_FOR_BAND:
+                lo = [p["ci_low"] if math.isfinite(p["ci_low"]) else p["mean"] for p in c]
+                hi = [p["ci_high"] if math.isfinite(p["ci_high"]) else p["mean"] for p in c]
+                if top is not None:
+                    hi = [min(h, top) for h in hi]
+                ax.fill_between(x, lo, hi, color=col, alpha=0.15, lw=0)
+            if xkey == "env_steps":
+                (banded if n >= MIN_SEEDS_FOR_BAND else seeds_only).append(res["label"])
         for key, ref in env["references"].items():
             if "mean" not in ref:
                 continue
@@ -42,18 +76,33 @@ def plot_env(name: str, env: dict, path: Path) -> None:
             )
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
-    # y-range from the means and the reference lines: a 3-seed t-band of a bimodal
-    # algorithm (Ind) would otherwise squash every curve (bands are clipped, not hidden).
-    ys = [p["mean"] for r in env["algorithms"].values() for p in r["curve"]]
+    # y-range: every seed's values and the reference lines
+    ys = [
+        p["value"]
+        for r in env["algorithms"].values()
+        for run in r.get("runs", [])
+        for p in run["points"]
+    ]
+    ys += [p["mean"] for r in env["algorithms"].values() for p in r["curve"]]
     ys += [ref["mean"] for ref in env["references"].values() if "mean" in ref]
     if ys:
         lo, hi = min(ys), max(ys)
-        pad = 0.2 * (hi - lo) + 1e-3
+        pad = 0.06 * (hi - lo) + 1e-3
         axes[0].set_ylim(lo - pad, hi + pad)
     axes[0].set_ylabel("team value (discounted, Monte Carlo)")
     st = env["settings"]
-    fig.suptitle(f"{name}: {st['env']}\n{st['eval']}; mean ± 95% CI over seeds", fontsize=9)
-    axes[2].legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    note = "thin lines: each seed; thick: the mean over seeds"
+    if seeds_only:
+        note += (
+            f"; no CI band with fewer than {MIN_SEEDS_FOR_BAND} seeds (final 95% t-intervals "
+            "in results.md)"
+        )
+    if banded:
+        note += "; bands: 95% t-interval over seeds" + (
+            ", clipped at the optimum (a team value cannot exceed it)" if top is not None else ""
+        )
+    fig.suptitle(f"{name}: {st['env']}\n{st['eval']}\n{note}", fontsize=9)
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return fig
