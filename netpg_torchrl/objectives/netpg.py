@@ -49,9 +49,15 @@ class NetPGLoss(LossModule):
     ``E[hat R sum_n grad log pi] = (1 - gamma) grad u`` because ``s_T1`` is drawn from
     the normalised discounted occupancy. With ``c = 1/(1-gamma)``, ``hat(nabla)_i u_i``
     is an unbiased estimate of ``nabla_i u_i`` (eq. ``eq_gradient``) *when the beliefs
-    are exact* (``hat(theta)^i = theta``, the lemma's assumption); with inexact
-    beliefs holder ``i`` differentiates the policy it believes in, and the estimate is
-    biased. ``unbiased_scale=False`` gives the literal eq. ``eq_def_sg`` (equivalent to
+    are exact* (``hat(theta)^i = theta``, the lemma's assumption). With inexact
+    beliefs it is biased for ``nabla_i u_i``, and it is not the gradient of the value
+    holder ``i`` believes in either: actions are drawn with every agent's own view
+    (agent ``n`` acts with ``hat(theta)^n``) and scored with holder ``i``'s view, so the
+    baselines of the advantage and TD estimators no longer cancel and q and
+    advantage/TD estimate different vectors. Its mean is then
+    ``c E_{s ~ d_b, a ~ pi_b}[R_i sum_n grad log pi_n(a_n | s; hat(theta)^i)]`` with the
+    behaviour policy ``pi_b`` (tested in ``tests/test_inexact_beliefs.py``); the bias
+    vanishes as the belief errors do. ``unbiased_scale=False`` gives the literal eq. ``eq_def_sg`` (equivalent to
     step sizes ``(1-gamma) alpha_t``).
 
     Args:
