@@ -221,10 +221,9 @@ def test_loss_baseline_matches_the_regression_written_out():
     assert got.item() == pytest.approx(total / count, rel=1e-5)
 
 
-def test_loss_baseline_of_several_runs_keeps_the_0_1_normalisation():
-    # Pinned so that the restructure keeps the numbers: with R > 1 the per-run error is
-    # divided by every run's count and summed (sum_i err_j / count_i), not by its own
-    # count; see the comment in LearnedBaselineLoss.forward.
+def test_loss_baseline_of_several_runs_is_the_sum_of_each_runs_own_mean():
+    # Runs with different numbers of valid samples: each run's error is averaged over its
+    # own samples (0.1 divided it by every run's count, coupling the runs).
     bl = _random_baseline(2)
     batch = _batch(rep=2).collect()
     batch["valid"][1, :5] = False
@@ -238,7 +237,7 @@ def test_loss_baseline_of_several_runs_keeps_the_0_1_normalisation():
         n_valid = int(sub["valid"].sum())
         per_run.append(LearnedBaselineLoss(one)(sub)["loss_baseline"] * n_valid * N)
         counts.append(n_valid * N)
-    expected = sum(e / c for e in per_run for c in counts)
+    expected = sum(e / c for e, c in zip(per_run, counts))
     torch.testing.assert_close(got, expected)
 
 

@@ -341,11 +341,11 @@ class LearnedBaselineLoss(LossModule):
         target = (q - bl.loc.unsqueeze(nr)) / bl.scale.unsqueeze(nr)
         count = (w.sum(nr) * n).clamp_min(1.0)  # [*R, 1, 1]
         err = ((bl.normalized_value(obs) - target).pow(2) * w).sum((nr, nr + 1))  # [*R, 1]
-        # Kept exactly as in netpg-torchrl 0.1 (same numbers): err is [*R, 1] and count
-        # [*R, 1, 1], so err / count broadcasts to [*R, *R, 1] and run j's term is
-        # divided by every run's count (sum_i err_j / count_i) rather than its own.
-        # Adam makes the step almost insensitive to that factor; see the changelog note.
-        loss = (err / count).sum()
+        # Each run's mean squared error over its own valid samples and agents, summed
+        # over runs (runs are independent: run r's parameters only enter term r).
+        # netpg-torchrl 0.1 divided err [*R, 1] by count [*R, 1, 1], which broadcast to
+        # [*R, *R, 1]: every run's error was divided by every run's count and summed.
+        loss = (err.reshape(rep) / count.reshape(rep)).sum()
         return TensorDict({"loss_baseline": loss}, batch_size=[])
 
 
