@@ -66,6 +66,9 @@ from netpg_torchrl.graphs import graph_from_name  # noqa: E402
 from netpg_torchrl.runs.plotting import plot_band  # noqa: E402
 from netpg_torchrl.runs.stats import EMA_RATE, ci_band, ema  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reproduce_paper import read_csv  # noqa: E402  (the same metrics.csv layout)
+
 GAME = NewsvendorParams(n_agents=5)
 GAMMA = 0.95
 T_PAPER = 2000
@@ -244,20 +247,6 @@ def write_csv(path: Path, results: dict, every: int) -> None:
             rows = sorted(set(range(0, T, every)) | {T - 1, min(T_PAPER, T) - 1})
             for t in rows:
                 f.write(f"{name},{t + 1}," + ",".join(f"{s[t].item():.6g}" for s in stats) + "\n")
-
-
-def read_csv(path: Path) -> dict[str, dict[str, torch.Tensor]]:
-    import csv
-
-    data: dict[str, dict[str, list[float]]] = {}
-    with open(path, newline="") as f:
-        for row in csv.DictReader(f):
-            cols = data.setdefault(row.pop("config"), {})
-            for k, v in row.items():
-                cols.setdefault(k, []).append(float(v))
-    return {
-        n: {k: torch.tensor(v, dtype=torch.float64) for k, v in c.items()} for n, c in data.items()
-    }
 
 
 # ---------------------------------------------------------------------------
