@@ -124,6 +124,7 @@ def test_huge_period_is_checked_without_materialising_windows():
     cfg = parse_args(["--period", "100000"])
     assert cfg.netpg.period == 100000
 
+
 def test_diverging_run_warns_naming_the_step_size(tmp_path):
     cfg = _cfg(tmp_path, netpg=NetPGConfig(n_replications=2, seed=3, alpha0=1e6))
     with pytest.warns(DivergenceWarning, match=r"belief_error = .* exceeds 10000.*alpha0=1e\+06"):

@@ -51,7 +51,7 @@ from netpg_torchrl.modules.coupled_gaussian import CoupledGaussianHead
 from netpg_torchrl.modules.features import MLPFeatures
 from netpg_torchrl.modules.policy import CoupledPolicy
 
-__all__ = ["make_coupled_policy", "find_agent_group", "ActionKind"]
+__all__ = ["ActionKind", "find_agent_group", "init_mlp_params", "make_coupled_policy", "make_mlp"]
 
 ActionKind = Literal["index", "one_hot", "index_last_dim", "continuous"]
 
@@ -200,7 +200,7 @@ def _observation(
     return key, int(shape[1])
 
 
-def _mlp(n_in: int, n_out: int, num_cells: Sequence[int], activation: type[nn.Module]):
+def make_mlp(n_in: int, n_out: int, num_cells: Sequence[int], activation: type[nn.Module]):
     """The per-agent architecture on the ``meta`` device (its init touches no RNG)."""
     layers: list[nn.Module] = []
     sizes = [n_in, *num_cells]
@@ -370,7 +370,7 @@ def make_coupled_policy(
     kind, n_out = _action_kind(action_key, spec, spec.shape[nb + 1 :])
     obs_key, n_in = _observation(env, group, observation_key, n_agents)
     g = init_generator if init_generator is not None else torch.Generator().manual_seed(0)
-    template = _mlp(n_in, n_out, num_cells, activation)
+    template = make_mlp(n_in, n_out, num_cells, activation)
     net = _copies(
         template,
         n_replications,
@@ -412,3 +412,6 @@ def make_coupled_policy(
 
 
 __all__ += ["EncodedActionHead", "init_mlp_params"]
+
+#: The 0.1 (private) name of :func:`make_mlp`.
+_mlp = make_mlp

@@ -53,7 +53,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from netpg_torchrl.modules.features import MLPFeatures
-from netpg_torchrl.modules.from_specs import _mlp, init_mlp_params
+from netpg_torchrl.modules.from_specs import init_mlp_params, make_mlp
 
 __all__ = ["LearnedBaseline", "LearnedBaselineLoss", "fit_baseline"]
 
@@ -118,7 +118,7 @@ class LearnedBaseline(TensorDictModuleBase):
         self.n_updates = int(n_updates)
         self.stats_decay = float(stats_decay)
         n_in = obs_dim * n_agents if centralized else obs_dim
-        template = _mlp(n_in, 1, num_cells, activation)
+        template = make_mlp(n_in, 1, num_cells, activation)
         g = generator if generator is not None else torch.Generator().manual_seed(0)
         params = init_mlp_params(template, (*rep, n_agents), generator=g, last_layer_scale=0.0)
         self.params = TensorDictParams(params)

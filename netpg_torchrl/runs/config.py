@@ -114,6 +114,8 @@ RESUME_SAFE: frozenset[str] = frozenset(
         "overwrite",
     }
 )
+
+
 class RunSetupError(ValueError):
     """A run that cannot start as configured: a bad output directory, a directory that
     already holds another run's results, a resume that cannot be done.
@@ -200,7 +202,7 @@ class NetPGConfig:
     initial_inventory: float = 1.0
     """every agent's inventory at reset, >= 0."""
     unbiased_scale: bool = True
-    """scale the gradient by 1/(1-gamma) so it is unbiased (see NetPGLoss)."""
+    """scale the gradient by 1/(1-gamma): unbiased for grad u_i when beliefs are exact (see NetPGLoss)."""
 
     def __post_init__(self) -> None:
         self.n_agents = _check_int("n_agents", self.n_agents, 2)
