@@ -4,7 +4,7 @@ The paper's setup -- N = 5 agents, gamma = 0.95, theta ~ N(0, 0.3^2), an undirec
 time-varying star (its edges dealt over 5 iterations), the advantage estimator
 (eq. ``eq_r_info_1``), coupled mellowmax policies and alpha_t = alpha_0 / sqrt(t) --
 with R replications run as one batch. The defaults (20 replications x 300
-iterations) take about a minute and a half on a 2-core CPU; the paper's figure
+iterations) take about 70 s on a quiet 2-core CPU (measured); the paper's figure
 uses ``--replications 100 --iterations 2000``.
 
     python examples/newsvendor_netpg.py                      # W&B offline + CSV

@@ -10,7 +10,7 @@ The script evaluates the uniform random policy, the initial policies and the
 trained ones with the same Monte Carlo budget (``evaluate_team_value``: same env
 factory, horizon, episodes and seed) and prints the discounted team returns.
 
-    python examples/vmas_netpg.py                     # ~3 min on one CPU thread
+    python examples/vmas_netpg.py                     # ~25 s on one CPU thread (22 s measured, quiet machine)
     python examples/vmas_netpg.py --iterations 20     # smoke run
 """
 
