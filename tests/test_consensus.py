@@ -309,3 +309,24 @@ def test_belief_error_matches_definition() -> None:
         lambda x: x.diagonal(dim1=1, dim2=2).movedim(-1, 1)[:, None].expand_as(x).clone()
     )
     assert belief_error(agreed).abs().max() == 0
+
+
+@pytest.mark.parametrize("n", [3, 4])
+def test_row_mix_equals_row_of_the_full_mix(n):
+    # The decentralised runtime's row form of eq_local_update against consensus_mix.
+    from netpg_torchrl.graphs.weights import weights_from_name
+    from netpg_torchrl.transforms.consensus import consensus_mix, consensus_row_mix
+
+    g = torch.Generator().manual_seed(3)
+    copies = torch.randn(2, n, n, 3, generator=g)
+    adj = torch.rand(n, n, generator=g) < 0.6
+    adj = (adj | adj.T) & ~torch.eye(n, dtype=torch.bool)
+    w = weights_from_name("equal")(adj)
+    full = consensus_mix(copies, w, param_ndim=1)
+    for i in range(n):
+        rows = {nb: copies[:, nb] for nb in range(n) if nb == i or adj[i, nb]}
+        got = consensus_row_mix(rows, w[i], i)
+        torch.testing.assert_close(got, full[:, i], rtol=1e-6, atol=1e-6)
+        assert torch.equal(got[:, i], copies[:, i, i])  # the owner stays pinned
+    with pytest.raises(KeyError, match="holder's own row"):
+        consensus_row_mix({0: copies[:, 0]}, w[1], 1)

@@ -179,3 +179,14 @@ def test_own_view_needs_square_holder_owner_dims(shape):
 
     with pytest.raises(ValueError, match=r"\[\.\.\., N, N, K\] with N >= 2"):
         own_coupled_logits(torch.zeros(shape))
+
+
+def test_holder_coupled_logits_equal_own_coupled_logits_row_by_row():
+    from netpg_torchrl.functional.policy import holder_coupled_logits, own_coupled_logits
+
+    x = torch.randn(2, 4, 4, 3, generator=torch.Generator().manual_seed(0))
+    own = own_coupled_logits(x)
+    for i in range(4):
+        assert torch.equal(holder_coupled_logits(x[..., i, :, :], i), own[..., i, :])
+    with pytest.raises(ValueError, match="holder=4"):
+        holder_coupled_logits(x[..., 0, :, :], 4)

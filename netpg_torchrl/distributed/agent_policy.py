@@ -9,13 +9,11 @@ so the numbers equal that holder's slice of the single-process ones.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from netpg_torchrl.functional.policy import coupled_logits
+from netpg_torchrl.functional.policy import coupled_logits, holder_coupled_logits
 from netpg_torchrl.modules.coupled_categorical import sample_categorical
 
 __all__ = ["AgentPolicy", "own_only_gradient"]
@@ -61,12 +59,7 @@ class AgentPolicy(nn.Module):
         x = self.features(row, obs, row.batch_dims - 1)  # [*R, *L, N_o, K]
         if not self.coupled:
             return x[..., 0, :]
-        n, i = self.n_agents, self.agent
-        mask = torch.zeros(n, 1, dtype=torch.bool, device=x.device)
-        mask[i] = True
-        # own_mellowmax_others, holder i's slice: log(1/(N-1) sum_{j != i} exp x^i_j)
-        others = torch.logsumexp(x.masked_fill(mask, float("-inf")), dim=-2) - math.log(n - 1)
-        return x[..., i, :] - others
+        return holder_coupled_logits(x, self.agent)
 
     def act(
         self, row: TensorDictBase, obs: torch.Tensor, generator: torch.Generator, shared: bool

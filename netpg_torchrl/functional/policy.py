@@ -24,6 +24,7 @@ __all__ = [
     "others_index",
     "own_coupled_logits",
     "own_mellowmax_others",
+    "holder_coupled_logits",
 ]
 
 
@@ -115,7 +116,29 @@ def own_mellowmax_others(x: torch.Tensor) -> torch.Tensor:
             f"own_mellowmax_others needs x of shape [..., N, N, K] with N >= 2; got {tuple(x.shape)}."
         )
     eye = torch.eye(n, dtype=torch.bool, device=x.device).unsqueeze(-1)
-    return torch.logsumexp(x.masked_fill(eye, float("-inf")), dim=-2) - math.log(n - 1)
+    return _mellowmax_without(x, eye, n)
+
+
+def _mellowmax_without(x: torch.Tensor, excluded: torch.Tensor, n: int) -> torch.Tensor:
+    """``log(1/(N-1) sum exp x)`` over dim -2, leaving out the entries where ``excluded``."""
+    return torch.logsumexp(x.masked_fill(excluded, float("-inf")), dim=-2) - math.log(n - 1)
+
+
+def holder_coupled_logits(x: torch.Tensor, holder: int) -> torch.Tensor:
+    """``z^i_i = x^i_i - mellowmax_{j != i} x^i_j`` from one holder's view ``[..., N_o, K] -> [..., K]``.
+
+    What agent ``i`` acts with when it holds only its own row of beliefs (the
+    decentralised runtime); the same arithmetic as row ``i`` of :func:`own_coupled_logits`.
+    """
+    n = x.shape[-2] if x.ndim >= 2 else 0
+    if n < 2 or not 0 <= holder < n:
+        raise ValueError(
+            f"holder_coupled_logits needs x of shape [..., N, K] with N >= 2 and 0 <= holder < N; "
+            f"got shape {tuple(x.shape)} and holder={holder}."
+        )
+    excluded = torch.zeros(n, 1, dtype=torch.bool, device=x.device)
+    excluded[holder] = True
+    return x[..., holder, :] - _mellowmax_without(x, excluded, n)
 
 
 def own_coupled_logits(x: torch.Tensor) -> torch.Tensor:

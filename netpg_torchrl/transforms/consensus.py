@@ -15,11 +15,13 @@ computed as one batched matmul over the holder dim: no loop over replications,
 holders or owners. :func:`consensus_mix` is the pure tensor function,
 :func:`consensus_td` maps it over a TensorDict, and :class:`ConsensusTransform`
 wraps it with a communication graph, a weight rule and a step counter.
+:func:`consensus_row_mix` is the same equation for one holder that has only its own
+row and its in-neighbours' rows (the decentralised runtime).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -29,7 +31,7 @@ from torchrl.envs.transforms import Transform
 from netpg_torchrl.graphs.topologies import CommunicationGraph, complete_adjacency, star_adjacency
 from netpg_torchrl.graphs.weights import WeightRule, check_weights, weights_from_name
 
-__all__ = ["ConsensusTransform", "consensus_mix", "consensus_td"]
+__all__ = ["ConsensusTransform", "consensus_mix", "consensus_row_mix", "consensus_td"]
 
 
 def consensus_mix(
@@ -112,6 +114,29 @@ def consensus_mix(
         mixed = (w @ flat.flatten(-2)).unflatten(-1, (n, -1))
     eye = torch.eye(n, dtype=torch.bool, device=copies.device).unsqueeze(-1)
     return torch.where(eye, flat, mixed).reshape(copies.shape)
+
+
+def consensus_row_mix(
+    rows: Mapping[int, torch.Tensor], weights: torch.Tensor, holder: int, *, owner_dim: int = 1
+) -> torch.Tensor:
+    """Row ``holder`` of eq. ``eq_local_update`` from the rows a holder has: ``[*R, N_owner, *P]``.
+
+    ``rows`` maps ``l`` to holder ``l``'s belief row for ``l`` in ``N_i ∪ {i}`` (the
+    holder's own row included); ``weights`` is row ``i`` of ``W_t`` (``[N]``, zero off
+    the neighbourhood). The sum runs over ascending ``l``, the order of
+    :func:`consensus_mix`'s matrix product, and the owner's own entry stays pinned
+    (Assumption 2(ii)).
+    """
+    if holder not in rows:
+        raise KeyError(
+            f"rows must hold the holder's own row (holder={holder}); got {sorted(rows)}."
+        )
+    acc = None
+    for nb in sorted(rows):
+        c = weights[nb] * rows[nb]
+        acc = c if acc is None else acc + c
+    acc.select(owner_dim, holder).copy_(rows[holder].select(owner_dim, holder))
+    return acc
 
 
 def consensus_td(

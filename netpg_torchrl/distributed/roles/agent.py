@@ -20,6 +20,7 @@ from netpg_torchrl.distributed.setup import build_agent, build_graph
 from netpg_torchrl.functional.returns import estimate_return, gradient_scale
 from netpg_torchrl.graphs.weights import weights_from_name
 from netpg_torchrl.objectives.schedules import PolynomialDecay
+from netpg_torchrl.transforms.consensus import consensus_row_mix
 
 __all__ = ["AgentRank", "spec_tensor", "read_spec"]
 
@@ -281,13 +282,9 @@ class AgentRank:
         w = self.rule(adj, dtype=leaves[0].dtype)[i]  # [N]
         with torch.no_grad():
             for k, own in enumerate(leaves):
-                acc = None
-                for nb in sorted([*nbrs, i]):  # ascending l: the order of the matmul's sum
-                    x = own if nb == i else received[nb][k]
-                    c = w[nb] * x
-                    acc = c if acc is None else acc + c
-                acc[:, i] = own[:, i]  # the owner keeps theta_i (Assumption 2(ii))
-                own.copy_(acc)
+                rows = {nb: received[nb][k] for nb in nbrs}
+                rows[i] = own
+                own.copy_(consensus_row_mix(rows, w, i))  # eq_local_update, row i
 
     def _diagnostic(self, t: int) -> torch.Tensor:
         """``||theta_i - hat(theta)^l_i||^2`` for every holder ``l`` ``[R, N]``, from the holders' messages.
