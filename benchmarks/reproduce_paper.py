@@ -608,8 +608,10 @@ def write_claims_md(doc: dict, path: Path) -> None:
     """The claims table (paper's claim, reading, measured value, holds?) as markdown."""
     setup = doc["setup"]
     lines = [
-        f"Full run: {len(doc['final'])} configurations x {setup['replications']} replications x "
-        f"{setup['T_f']} iterations in {doc['wall_time_s']:.0f} s ({setup['processes']} processes). "
+        f"Full run: {len(doc['final']) + len(doc.get('fig3_unselected_alpha0', {}))} configurations "
+        f"({len(doc['final'])} in the figures) x {setup['replications']} replications x "
+        f"{setup['T_f']} iterations in {doc['wall_time_s']:.0f} s of the script's clock "
+        f"({setup['processes']} processes). "
         f"Gradient scale: {setup.get('gradient_scale', setup.get('unbiased_scale'))}. "
         "Selected alpha_0: "
         + ", ".join(f"{k} {v:g}" for k, v in doc["selected_alpha0"].items())

@@ -139,7 +139,9 @@ def test_fused_nan_is_named_by_the_same_guard(tmp_path, monkeypatch):
         run_experiment(_run_cfg(tmp_path, "fused"), log=None)
     assert isinstance(info.value, FloatingPointError)  # what the fused branch raised before
     assert info.value.iteration == 3 and info.value.failures == {"reward": [1]}
-    assert not (tmp_path / "metrics.csv").exists()
+    # the fused backend keeps no checkpoint, so the finite iterations 1-2 are written
+    rows = (tmp_path / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2, rows[:1]
 
 
 def test_finite_guard_takes_the_iteration_of_a_chunk_row():

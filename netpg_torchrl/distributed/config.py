@@ -18,7 +18,8 @@ class DecentralisedConfig:
 
     Attributes:
         env: ``"newsvendor"`` (the paper's game and eq. ``eq_policy`` table),
-            ``"vmas:<scenario>"`` or ``"pettingzoo_newsvendor"`` (MLP heads, drop-in path).
+            ``"newsvendor_mlp"``, ``"vmas:<scenario>"`` or ``"pettingzoo_newsvendor"`` (MLP heads,
+            drop-in path).
         n_agents, n_replications, estimator, policy, topology, period, weights, gamma,
             alpha0, beta, init_std, belief_init, seed, demand, opportunity_cost,
             inventory_cost, initial_inventory, unbiased_scale: as
@@ -34,7 +35,8 @@ class DecentralisedConfig:
         connectivity_window: window of the realised-graph check (default: the
             graph's ``T_G``, else 1).
         peer_timeout: seconds before a silent peer counts as dead; every rank exits
-            within ``3 * peer_timeout`` of a failure.
+            after a bounded number of ``peer_timeout`` waits (4 by design; the tests check
+            that every rank exits and names the failed peer, not the exact bound).
         diagnostics: compute the belief error (holders send their belief about
             owner ``j`` to ``j``; counted as "diagnostic" traffic, off the graph).
         backend: ``"gloo"`` (CPU) or ``"nccl"`` (every rank on its GPU).

@@ -13,8 +13,8 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _reduce
 
 from netpg_torchrl.collectors.horizons import check_gamma
-from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
-from netpg_torchrl.functional.returns import estimate_return, gradient_scale
+from netpg_torchrl.collectors.two_horizon import Estimator
+from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
 
 __all__ = ["NetPGLoss", "estimate_return"]
 

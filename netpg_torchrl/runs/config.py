@@ -17,7 +17,8 @@ Every field carries an attribute docstring (the string literal under it); they
 are the ``--help`` texts, so the documentation and the CLI cannot drift apart.
 
 Run names and directories. A run is named
-``newsvendor_<policy>_<estimator>_<topology>[_fused]_s<seed>`` (the ``torchrl``
+``newsvendor_<policy>_<estimator>_<topology>[_fused]_s<seed>`` (``<topology>`` is ``none``
+for independent policies; the ``torchrl``
 backend keeps the name it always had; a ``fused`` run gets ``_fused``, so the two
 backends never share ``runs/<name>``). A *new* run refuses a directory that
 already holds results (config, metrics, checkpoint, CSV/W&B logs) unless
@@ -184,7 +185,7 @@ class NetPGConfig:
     gamma: float = 0.95
     """discount factor in (0, 1)."""
     alpha0: float = 0.1
-    """initial step size alpha_0 > 0 of alpha_t = alpha_0 / t^beta (0.1 was the best of the paper grid {10, 1, 0.1} for coupled advantage with the 1/(1-gamma) gradient scale; benchmarks/reproduce_paper.py)."""
+    """initial step size alpha_0 > 0 of alpha_t = alpha_0 / t^beta (a conservative default for the 1/(1-gamma) gradient scale; the reproduction selected alpha_0 = 10 at the literal scale for coupled advantage, i.e. 0.5 at this scale: benchmarks/results/paper/summary.json)."""
     beta: float = 0.5
     """step-size decay exponent in [1/2, 1) (Assumption as_step; 1/2 is the paper's 1/sqrt(t))."""
     init_std: float = 0.3
@@ -268,7 +269,7 @@ class RunConfig:
     checkpoint_every: int = 100
     """save a checkpoint every K iterations (0: only at the end and on SIGINT/SIGTERM)."""
     resume: bool = False
-    """continue from <output_dir>/checkpoint.pt with the config saved there; flags may only change the iterations (continue up to), output, logging and progress options."""
+    """continue from <output_dir>/checkpoint.pt with the config saved there; flags may only change the iterations (continue up to), output, logging, progress, checkpoint_every and plot options."""
     overwrite: bool = False
     """start a new run in an output_dir that holds results, deleting them first (config, metrics, checkpoints, csv/, wandb/, tensorboard/); without it such a run is refused."""
     backend: Backend = "torchrl"

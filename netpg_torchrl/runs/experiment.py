@@ -57,6 +57,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from netpg_torchrl.functional.returns import gradient_scale
 from netpg_torchrl.runs.backends import (
     BACKEND_TYPES,
     BUILDERS,
@@ -77,7 +78,7 @@ from netpg_torchrl.runs.checkpoint import (
     save_checkpoint,
 )
 from netpg_torchrl.runs.config import BACKENDS, ExperimentConfig, RunSetupError
-from netpg_torchrl.runs.guards import DivergenceMonitor, FiniteGuard
+from netpg_torchrl.runs.guards import DivergenceMonitor, FiniteGuard, NonFiniteError
 from netpg_torchrl.runs.loggers import MetricLogger, make_loggers
 from netpg_torchrl.runs.plotting import plot_metrics
 from netpg_torchrl.runs.results import write_results
@@ -246,7 +247,7 @@ def run_experiment(
     guard = FiniteGuard()
     c = cfg.netpg
     monitor = DivergenceMonitor(
-        alpha0=c.alpha0, gradient_scale=1.0 / (1.0 - c.gamma) if c.unbiased_scale else 1.0
+        alpha0=c.alpha0, gradient_scale=gradient_scale(c.gamma, c.unbiased_scale)
     )
     loggers = _open_loggers(
         cfg,
@@ -308,6 +309,14 @@ def run_experiment(
             if kind.supports_checkpoint:
                 checkpoint()  # final, or the interrupted state
                 files["checkpoint"] = ckpt_path
+    except NonFiniteError:
+        if bar is not None:
+            bar.close()
+        if kind.supports_checkpoint:
+            loggers.finish()  # the last checkpoint holds the finite iterations
+        else:  # no checkpoint to fall back on: keep the iterations before the bad one
+            _write_outputs(cfg, out, files, loggers, _stack(history, previous))
+        raise
     except BaseException:
         if bar is not None:
             bar.close()

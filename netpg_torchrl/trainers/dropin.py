@@ -160,7 +160,11 @@ def make_dropin_netpg(
         baseline_warmup: batches collected only to fit the learned baseline before
             training (no policy step), so that the first updates already subtract
             the return's mean instead of ``b = 0``. Data from earlier batches, so ``b``
-            adds no bias; each costs one iteration's env steps.
+            does not depend on the batch it is subtracted from; each costs one
+            iteration's env steps.
+        unbiased_scale: multiply the gradient by ``1/(1-gamma)`` (see :class:`NetPGLoss`:
+            unbiased for ``nabla_i u_i`` when beliefs are exact) or use the literal
+            eq. ``eq_def_sg``.
         verbose: print the estimator choice.
 
     Returns:
