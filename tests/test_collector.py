@@ -216,29 +216,106 @@ def test_value_lanes_restart_at_s_T1_and_s_T1_plus_1_stochastic_replay():
         torch.testing.assert_close(batch[INV_KEY][r], log[t1]["inventory"][r, 0].unsqueeze(-1))
 
 
-def test_truncated_main_lane_gives_invalid_rows_and_stops_accumulating():
+def _truncating_collector(truncation: str, max_steps: int | None = 3, estimator: str = "q"):
+    r_ = 64
+    return TwoHorizonCollector(
+        _env(r_, estimator, max_steps=max_steps),
+        _policy(_copies(r_, seed=8)),
+        gamma=0.8,
+        estimator=estimator,
+        generator=_gen(9),
+        truncation=truncation,
+    )
+
+
+def _collect_deterministic(col):
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        return col.collect()
+
+
+def test_truncated_main_lane_naive_terminate_gives_invalid_rows_and_stops_accumulating():
     r_, gamma, max_steps = 64, 0.8, 3
     copies = _copies(r_, seed=8)
-    col = TwoHorizonCollector(
-        _env(r_, "q", max_steps=max_steps),
-        _policy(copies),
-        gamma=gamma,
-        estimator="q",
-        generator=_gen(9),
-    )
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        batch = col.collect()
-    t1 = batch["T1"]
+    col = _truncating_collector("terminate")
+    with pytest.warns(UserWarning, match=r"NewsvendorEnv\(max_steps=3\).*truncation='terminate'"):
+        batch = _collect_deterministic(col)
+    t1, t2 = batch["T1"], batch["T2"][:, 0]
     assert torch.equal(batch["valid"], t1 < max_steps)
     assert batch["valid"].any() and (~batch["valid"]).any(), "pick seeds that hit both cases"
+    # cut: no s_T1, or the Q window needed steps past the limit
+    assert torch.equal(batch["cut"], t1 + t2 >= max_steps)
+    assert (batch["cut"] & batch["valid"]).any(), "some cut returns are used as if complete"
     start0 = (torch.full((N,), 1.0, dtype=torch.float64), torch.tensor(0))
     for r in range(r_):
-        t1r, t2r = int(t1[r]), int(batch["T2"][r, 0])
+        t1r, t2r = int(t1[r]), int(t2[r])
         _, _, rewards = _replay(copies["theta"][r], *start0, max_steps)
         # rewards after the truncating step (t >= max_steps) are not accumulated
         q = _discounted(rewards[t1r : min(t1r + t2r + 1, max_steps)], gamma)
         torch.testing.assert_close(
             batch["agents", "q_value"][r], torch.full((N, 1), q, dtype=torch.float64)
+        )
+
+
+@pytest.mark.parametrize("estimator", ["q", "advantage", "td"])
+def test_truncation_continue_equals_the_env_without_a_time_limit(estimator):
+    # Newsvendor: reset-to-state restarts step_count only, so continuing a truncated
+    # lane from its own state is the untruncated process, step for step.
+    col = _truncating_collector("auto", estimator=estimator)
+    assert col.truncation == "auto" and col.truncation_plan.continue_lanes
+    batch = _collect_deterministic(col)
+    ref = _collect_deterministic(_truncating_collector("auto", None, estimator))
+    assert batch["T1"].max() > 3, "the limit must bite"
+    assert batch["valid"].all() and not batch["cut"].any()
+    for key in ("q_value", "value", "next_value", "reward_T1"):
+        if key in ref["agents"].keys():
+            torch.testing.assert_close(batch["agents", key], ref["agents", key])
+    torch.testing.assert_close(batch[INV_KEY], ref[INV_KEY])
+
+
+@pytest.mark.parametrize("estimator", ["q", "td"])
+def test_truncation_drop_marks_every_cut_sample_invalid(estimator):
+    max_steps = 3
+    col = _truncating_collector("drop", max_steps, estimator)
+    with pytest.warns(UserWarning, match="truncation='drop' dropped the cut samples"):
+        batch = _collect_deterministic(col)
+    t1, t2 = batch["T1"], batch["T2"]
+    offset = torch.tensor([0, 0, 1][: lanes_for(estimator)])
+    need = (t1.unsqueeze(-1) + offset + t2).max(-1).values  # the last step any window needs
+    if estimator == "td":  # the main lane must also reach s_{T1+1}
+        need = torch.maximum(need, t1 + 1)
+    # every lane starts (or restarts) with step_count <= its start time, so a window
+    # is cut exactly when it needs a step at or past the first truncation at step 3
+    expected_cut = need >= max_steps
+    if estimator == "td":  # value lanes are restarted with step_count 0: they fit longer
+        restart = t1.unsqueeze(-1) + offset
+        lane_need = (restart + t2)[:, 1:] - restart[:, 1:]  # steps after the restart
+        main_cut = torch.maximum(t1 + t2[:, 0], t1 + 1) >= max_steps
+        expected_cut = main_cut | (lane_need >= max_steps).any(-1)
+    assert torch.equal(batch["cut"], expected_cut)
+    assert batch["cut"].any() and (~batch["cut"]).any()
+    assert torch.equal(batch["valid"], ~batch["cut"])
+
+
+def test_truncation_warns_once_per_collector():
+    col = _truncating_collector("drop")
+    with pytest.warns(UserWarning, match="were invalid or cut short"):
+        _collect_deterministic(col)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _collect_deterministic(col)
+
+
+def test_truncation_bad_name_and_unsupported_modes():
+    with pytest.raises(ValueError, match="truncation='cut' is not one of"):
+        _truncating_collector("cut")
+    with pytest.raises(ValueError, match="truncation='extend' raises TorchRL StepCounter"):
+        _truncating_collector("extend")
+    env = _NoSetState(n_agents=N, batch_size=[4, 1], seed=0, max_steps=3)
+    with pytest.raises(ValueError, match="truncation='continue' resets a truncated lane"):
+        TwoHorizonCollector(
+            env, _policy(_copies(4)), gamma=0.9, estimator="q", truncation="continue"
         )
 
 

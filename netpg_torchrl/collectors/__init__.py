@@ -1,6 +1,12 @@
 """The two-horizon episodic collector (Algorithm ``alg_est_PG``)."""
 
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
+from netpg_torchrl.collectors.state import resolve_state_keys
+from netpg_torchrl.collectors.truncation import (
+    TRUNCATIONS,
+    describe_time_limit,
+    find_step_counters,
+)
 from netpg_torchrl.collectors.two_horizon import (
     ESTIMATORS,
     Estimator,
@@ -11,8 +17,12 @@ from netpg_torchrl.collectors.two_horizon import (
 __all__ = [
     "ESTIMATORS",
     "Estimator",
+    "TRUNCATIONS",
     "TwoHorizonCollector",
     "check_gamma",
+    "describe_time_limit",
+    "find_step_counters",
     "lanes_for",
+    "resolve_state_keys",
     "sample_geometric",
 ]
