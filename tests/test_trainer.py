@@ -8,6 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from netpg_torchrl.functional.metrics import TRAINER_METRICS
 from netpg_torchrl.trainers import METRICS, holder_gradient_norm, make_newsvendor_netpg
 
 R, N = 4, 3
@@ -28,7 +29,8 @@ def test_tiny_run_metrics():
     metrics = trainer.train(3)
     assert metrics.batch_size == (3, R)
     assert {"reward", "grad_norm", "belief_error", "alpha", "env_steps"} <= set(metrics.keys())
-    assert set(metrics.keys()) == set(METRICS)
+    assert set(METRICS) <= set(metrics.keys())
+    assert set(metrics.keys()) == set(TRAINER_METRICS)
     for key, value in metrics.items():
         assert torch.isfinite(value).all(), key
     assert (metrics["env_steps"] > 0).all()

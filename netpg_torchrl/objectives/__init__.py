@@ -7,12 +7,13 @@ from netpg_torchrl.objectives.learned_baseline import (
     fit_baseline,
 )
 from netpg_torchrl.objectives.netpg import NetPGLoss, estimate_return
-from netpg_torchrl.objectives.schedules import PolynomialDecay, check_beta
+from netpg_torchrl.objectives.schedules import NormalizedStep, PolynomialDecay, check_beta
 
 __all__ = [
     "LearnedBaseline",
     "LearnedBaselineLoss",
     "NetPGLoss",
+    "NormalizedStep",
     "PolynomialDecay",
     "check_beta",
     "estimate_return",

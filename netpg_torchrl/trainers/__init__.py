@@ -9,11 +9,19 @@ import importlib
 import warnings
 
 from netpg_torchrl.trainers.dropin import make_dropin_netpg
-from netpg_torchrl.trainers.netpg import METRICS, NetPGTrainer, holder_gradient_norm
+from netpg_torchrl.trainers.netpg import (
+    METRICS,
+    TRAINER_METRICS,
+    GradNormGrowthWarning,
+    NetPGTrainer,
+    holder_gradient_norm,
+)
 from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg, seed_streams
 
 __all__ = [
     "METRICS",
+    "TRAINER_METRICS",
+    "GradNormGrowthWarning",
     "NetPGTrainer",
     "holder_gradient_norm",
     "make_dropin_netpg",

@@ -12,17 +12,34 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from netpg_torchrl.functional.metrics import METRICS, mean_holder_norm
+from netpg_torchrl.functional.metrics import (
+    METRICS,
+    TRAINER_METRICS,
+    cut_fraction,
+    mean_holder_norm,
+)
+from netpg_torchrl.functional.schedule import check_step_rule, clip_factor, grad_norm_growth
 from netpg_torchrl.modules.beliefs import _diag
 from netpg_torchrl.objectives.learned_baseline import (
     LearnedBaseline,
     LearnedBaselineLoss,
     fit_baseline,
 )
-from netpg_torchrl.objectives.schedules import PolynomialDecay
-from netpg_torchrl.transforms.belief_error import belief_error
+from netpg_torchrl.objectives.schedules import NormalizedStep, PolynomialDecay
+from netpg_torchrl.transforms.belief_error import belief_error, belief_error_relative
 
-__all__ = ["METRICS", "NetPGTrainer", "holder_gradient_norm", "holder_gradient_sq_norm"]
+__all__ = [
+    "METRICS",
+    "TRAINER_METRICS",
+    "GradNormGrowthWarning",
+    "NetPGTrainer",
+    "holder_gradient_norm",
+    "holder_gradient_sq_norm",
+]
+
+
+class GradNormGrowthWarning(RuntimeWarning):
+    """The gradient norm grew by ``NetPGTrainer.growth_warning`` or more within a few iterations."""
 
 
 def holder_gradient_sq_norm(copies: TensorDictBase) -> torch.Tensor:
@@ -78,6 +95,30 @@ class NetPGTrainer:
             for independent learners that keep no beliefs.
         alpha0: initial step size ``alpha_0 > 0``.
         beta: decay exponent (``alpha_t = alpha_0 / t^beta``, Assumption ``as_step``).
+        step_rule: ``"plain"`` (default): the paper's step ``alpha_t hat(nabla)_i u_i``
+            (eq. ``eq_pg``), bit-identical to earlier releases; ``"normalized"``: the step
+            ``(alpha_t / s_t) hat(nabla)_i u_i`` with ``s_t`` (metric ``step_scale``) the
+            bias-corrected RMS of the earlier iterations' non-zero ``grad_norm`` (the
+            current one until the run's first non-zero gradient), at least
+            ``grad_norm_t / step_scale_cap``, one per run and common to its agents
+            (:class:`~netpg_torchrl.objectives.schedules.NormalizedStep`), so ``alpha_0``
+            is a length in parameter space whatever the rewards' scale. Which rule keeps
+            the convergence guarantee, and under which condition:
+            :mod:`netpg_torchrl.functional.schedule`.
+        step_scale_decay, step_scale_eps, step_scale_cap: the moving average's decay,
+            the floor of ``s_t`` and its cap ratio (``s_t >= grad_norm_t / cap``: no step
+            longer than ``cap * alpha_t``; ``None``: no cap), ``"normalized"`` only.
+        max_grad_norm: optional clip of each agent's gradient norm
+            ``||hat(nabla)_i u_i||`` to at most this (after the rule's scaling: with
+            ``"normalized"`` it clips the scaled gradient). Biased whenever it binds.
+            ``None`` (default): no clipping.
+        growth_warning: warn (:class:`GradNormGrowthWarning`, once per trainer) when a
+            gradient norm (mean over runs) is this factor or more above the geometric
+            mean of its values in the ``growth_window - 1`` iterations before
+            (:func:`~netpg_torchrl.functional.schedule.grad_norm_growth`), naming the
+            step size;
+            ``None`` turns it off. The ``grad_norm`` metric is the raw estimate's norm,
+            before any scaling or clipping.
         guard: optional hook ``guard(trainer, metrics)`` called at the end of every
             :meth:`step`, after consensus (the copies still hold this iteration's
             ``.grad``); e.g. :class:`~netpg_torchrl.runs.guards.FiniteGuard`,
@@ -103,6 +144,13 @@ class NetPGTrainer:
         guard: Callable[[NetPGTrainer, TensorDict], None] | None = None,
         baseline_loss: LearnedBaselineLoss | None = None,
         baseline_optimizer: torch.optim.Optimizer | None = None,
+        step_rule: str = "plain",
+        step_scale_decay: float = 0.9,
+        step_scale_eps: float = 1e-8,
+        step_scale_cap: float | None = 10.0,
+        max_grad_norm: float | None = None,
+        growth_warning: float | None = 10.0,
+        growth_window: int = 5,
     ):
         if (
             isinstance(alpha0, bool)
@@ -123,6 +171,34 @@ class NetPGTrainer:
                 stacklevel=2,
             )
             baseline_loss = LearnedBaselineLoss(postproc)
+        step_rule = check_step_rule(step_rule)
+        if max_grad_norm is not None and (
+            isinstance(max_grad_norm, bool)
+            or not isinstance(max_grad_norm, numbers.Real)
+            or not 0 < max_grad_norm < math.inf
+        ):
+            raise ValueError(
+                f"max_grad_norm={max_grad_norm!r} must be a finite real > 0 (the largest "
+                "per-agent gradient norm a step may use) or None for no clipping."
+            )
+        if growth_warning is not None and (
+            isinstance(growth_warning, bool)
+            or not isinstance(growth_warning, numbers.Real)
+            or not 1 < growth_warning < math.inf
+        ):
+            raise ValueError(
+                f"growth_warning={growth_warning!r} must be a finite real > 1 (the growth "
+                "factor of the gradient norm that triggers the warning) or None to turn it off."
+            )
+        if (
+            isinstance(growth_window, bool)
+            or not isinstance(growth_window, numbers.Integral)
+            or growth_window < 2
+        ):
+            raise ValueError(
+                f"growth_window={growth_window!r} must be an int >= 2 (iterations over which "
+                "the gradient norm's growth is measured)."
+            )
         if baseline_loss is None and baseline_optimizer is not None:
             raise ValueError("baseline_optimizer= needs baseline_loss= (the term it steps).")
         if baseline_loss is not None and not isinstance(baseline_loss, LearnedBaselineLoss):
@@ -135,6 +211,24 @@ class NetPGTrainer:
         self.copies = loss.policy.copies
         self.optimizer = torch.optim.SGD(self.copies.parameters(), lr=float(alpha0))
         self.scheduler = PolynomialDecay(self.optimizer, beta=beta)
+        self.alpha0, self.beta = float(alpha0), float(beta)
+        rep = self.copies.batch_size[:-2]
+        #: where the copies live (a TensorDict's own ``device`` may be None)
+        self.device = next(iter(self.copies.values(True, True))).device
+        self.step_rule = step_rule
+        self.step_scale = (
+            NormalizedStep(rep, decay=step_scale_decay, eps=step_scale_eps, cap=step_scale_cap)
+            if step_rule == "normalized"
+            else None
+        )
+        self.max_grad_norm = None if max_grad_norm is None else float(max_grad_norm)
+        self.growth_warning = None if growth_warning is None else float(growth_warning)
+        self.growth_window = int(growth_window)
+        self._grad_history: list[torch.Tensor] = []
+        self._growth_warned = False
+        #: env steps of batches collected outside :meth:`step` (baseline warm-up via
+        #: :meth:`fit_baseline`), ``[*R]``: added to the next iteration's ``env_steps``.
+        self.pending_env_steps = torch.zeros(rep, device=self.device)
         self.iteration = 0
         self.guard = guard
         self.baseline_loss = baseline_loss
@@ -152,14 +246,27 @@ class NetPGTrainer:
         return None if self.baseline_loss is None else self.baseline_loss.baseline
 
     def fit_baseline(self, batch: TensorDictBase) -> torch.Tensor | None:
-        """Fits the learned baseline on ``batch`` (``loss_baseline`` before the fit, or ``None``).
+        """Fits the learned baseline on a warm-up ``batch`` (``loss_baseline`` before the fit, or ``None``).
 
-        :meth:`step` calls it after the policy loss; also usable for warm-up batches
-        that train only the baseline.
+        For batches collected outside :meth:`step` that train only the baseline (no
+        policy step; :meth:`step` fits on its own batch itself). Their env steps are
+        counted: ``batch["env_steps"]`` (summed over a run's samples) goes to
+        :attr:`pending_env_steps` and into the next iteration's ``env_steps`` metric,
+        so a sum of ``env_steps`` over iterations is every step the env took. Without a
+        learned baseline nothing is fitted or counted.
         """
         if self.baseline_loss is None:
             return None
+        if "env_steps" in batch.keys():
+            steps = self._run_env_steps(batch)
+            self.pending_env_steps = self.pending_env_steps.to(steps.device) + steps
         return fit_baseline(self.baseline_loss, self.baseline_optimizer, batch)
+
+    def _run_env_steps(self, batch: TensorDictBase) -> torch.Tensor:
+        """``batch["env_steps"]`` summed over the dims after the runs' ``[*R]``: ``[*R]`` float32."""
+        rep = self.copies.batch_size[:-2]
+        steps = batch["env_steps"].to(torch.float32)
+        return steps.reshape(*rep, -1).sum(-1)
 
     def generators(self) -> dict[str, torch.Generator]:
         """The random streams that still run after construction, by name.
@@ -180,8 +287,10 @@ class NetPGTrainer:
 
         The parameter copies (true parameters and beliefs), optimizer and scheduler
         state, the iteration count (which is also the consensus step), the
-        consensus buffers, the states of all :meth:`generators`, and the learned
-        baseline with its optimizer (``"baseline"``, ``None`` without one): a trainer
+        consensus buffers, the states of all :meth:`generators`, the learned
+        baseline with its optimizer (``"baseline"``, ``None`` without one), and the step
+        rule's running scale, the gradient-norm history of the growth warning and the
+        uncounted warm-up env steps (``"step"``): a trainer
         built with the same arguments and given this via :meth:`load_state_dict`
         continues bit-identically. Loadable with ``torch.load(..., weights_only=True)``.
         """
@@ -193,13 +302,20 @@ class NetPGTrainer:
             "consensus": None if self.consensus is None else dict(self.consensus.state_dict()),
             "rng": {k: g.get_state() for k, g in self.generators().items()},
             "baseline": _baseline_state(self.baseline_loss, self.baseline_optimizer),
+            "step": {
+                "scale": None if self.step_scale is None else self.step_scale.state_dict(),
+                "grad_history": [g.clone() for g in self._grad_history],
+                "growth_warned": self._growth_warned,
+                "pending_env_steps": self.pending_env_steps.clone(),
+            },
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         """Restore a :meth:`state_dict` in place (the optimizer keeps its parameters).
 
         Also reads states saved before the learned baseline moved into the trainer
-        (key ``"postproc"``, same content).
+        (key ``"postproc"``, same content) and before the step rules (no ``"step"``:
+        a fresh running scale and no pending env steps).
         """
         need = ("iteration", "copies", "optimizer", "scheduler", "consensus", "rng")
         missing = [k for k in need if k not in state]
@@ -249,10 +365,103 @@ class NetPGTrainer:
         if saved_baseline is not None:
             self.baseline.load_state_dict(saved_baseline["module"])
             self.baseline_optimizer.load_state_dict(saved_baseline["optimizer"])
+        step_state = state.get("step")
+        if step_state is None:
+            if self.step_scale is not None:
+                old = self.step_scale
+                self.step_scale = NormalizedStep(
+                    old.avg.shape, decay=old.decay, eps=old.eps, cap=old.cap
+                )
+            self._grad_history, self._growth_warned = [], False
+            self.pending_env_steps = torch.zeros_like(self.pending_env_steps)
+        else:
+            if (step_state["scale"] is None) != (self.step_scale is None):
+                raise ValueError(
+                    "trainer state and trainer disagree on the step rule: the state was saved "
+                    f"with {'plain' if step_state['scale'] is None else 'normalized'} steps, "
+                    f"this trainer has step_rule={self.step_rule!r}."
+                )
+            if self.step_scale is not None:
+                self.step_scale.load_state_dict(step_state["scale"])
+            self._grad_history = [g.clone() for g in step_state["grad_history"]]
+            self._growth_warned = bool(step_state["growth_warned"])
+            self.pending_env_steps = step_state["pending_env_steps"].clone()
         self.iteration = int(state["iteration"])
 
+    def _scale_gradients(self, sq_norms: torch.Tensor, grad_norm: torch.Tensor) -> torch.Tensor:
+        """Applies the step rule and the clip to the copies' ``.grad`` in place; returns ``s_t`` ``[*R]``.
+
+        Under ``"plain"`` without clipping the gradients are left untouched (bit-identical
+        to the paper's update).
+        """
+        scale = torch.ones_like(grad_norm)
+        factor = None  # [*R, N], multiplies holder i's gradient
+        if self.step_scale is not None:
+            scale = self.step_scale.scale(grad_norm)
+            self.step_scale.update(grad_norm)
+            factor = (1.0 / scale).unsqueeze(-1).expand(sq_norms.shape)
+        if self.max_grad_norm is not None:
+            norms = sq_norms.sqrt() if factor is None else sq_norms.sqrt() * factor
+            clip = clip_factor(norms, self.max_grad_norm)
+            factor = clip if factor is None else factor * clip
+        if factor is not None:
+            nb = self.copies.batch_dims
+            for leaf in self.copies.values(include_nested=True, leaves_only=True):
+                if leaf.grad is not None:  # [*R, N_h, N_o, *P]: factor over [*R, N_h]
+                    f = factor.reshape(*factor.shape, *([1] * (leaf.grad.ndim - nb + 1)))
+                    leaf.grad.mul_(f)
+        return scale
+
+    def _check_growth(self, grad_norm: torch.Tensor, alpha: float) -> None:
+        """Warns once when the gradient norm grew ``growth_warning``-fold within the window.
+
+        The tested series is ``grad_norm`` averaged over the runs whose gradient is not
+        exactly zero (a run without a valid sample has none; an iteration where no run
+        has one is skipped): one number per iteration, the figure a user plots (
+        :func:`~netpg_torchrl.functional.schedule.grad_norm_growth`). Pooling the runs
+        keeps one run that starts in a flat region (a small first gradient that then
+        grows, as a stable run may) from triggering it; with ``R = 1`` the series is that
+        run's and the test is noisier.
+        """
+        if self.growth_warning is None:
+            return
+        live = grad_norm.detach().reshape(-1)
+        live = live[live > 0]  # runs without a valid sample have no gradient: no scale
+        if live.numel() == 0:
+            return
+        self._grad_history = [*self._grad_history, live.mean().reshape(1)][-self.growth_window :]
+        if self._growth_warned or len(self._grad_history) < 2:
+            return
+        history = torch.cat(self._grad_history)
+        growth = float(grad_norm_growth(history))
+        if not growth >= self.growth_warning:
+            return
+        self._growth_warned = True
+        hint = (
+            "lower alpha0 (e.g. by 10x)"
+            if self.step_rule == "normalized"
+            else "lower alpha0 (e.g. by 10x), or use step_rule='normalized' (steps relative to "
+            "the gradient's running scale; make_dropin_netpg's default)"
+        )
+        warnings.warn(
+            f"the gradient norm (mean over runs) grew {growth:.3g}x at iteration "
+            f"{self.iteration}: {float(history[-1]):.3g} against "
+            f"{float(history[:-1].log().mean().exp()):.3g} (geometric mean of the "
+            f"{history.shape[0] - 1} iterations before), with step size "
+            f"alpha_t = {alpha:.3g} (alpha0={self.alpha0:g}, beta={self.beta:g}, "
+            f"step_rule={self.step_rule!r}): the policies are probably being driven to "
+            f"near-deterministic ones. To fix it, {hint}, or pass max_grad_norm= to clip "
+            "(growth_warning=None silences this).",
+            GradNormGrowthWarning,
+            stacklevel=3,
+        )
+
     def step(self) -> TensorDict:
-        """Runs one iteration and returns its metrics (batch ``[*R]``)."""
+        """Runs one iteration and returns its metrics :data:`TRAINER_METRICS`, each ``[*R]``.
+
+        ``env_steps`` is per run: summed over the run's ``samples_per_run`` samples,
+        plus the steps of warm-up batches fitted since the previous iteration.
+        """
         batch = self.collector.collect()
         baseline = self.baseline
         if baseline is not None and getattr(self.collector, "postproc", None) is not baseline:
@@ -260,11 +469,14 @@ class NetPGTrainer:
         self.optimizer.zero_grad(set_to_none=True)
         out = self.loss(batch)
         out["loss_netpg"].backward()
-        grad_norm = mean_holder_norm(holder_gradient_sq_norm(self.copies), -1)
+        sq_norms = holder_gradient_sq_norm(self.copies)
+        grad_norm = mean_holder_norm(sq_norms, -1)
+        scale = self._scale_gradients(sq_norms, grad_norm)
         alpha = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
         self.scheduler.step()
-        self.fit_baseline(batch)  # after the policy loss: b(s_T1) above was fixed before it
+        if self.baseline_loss is not None:  # after the policy loss: b(s_T1) was fixed before it
+            fit_baseline(self.baseline_loss, self.baseline_optimizer, batch)
         if self.consensus is not None:
             # NaN/inf is the guard's to report (it names the iteration and the run layer
             # keeps the last checkpoint), so the transform's own check is off here.
@@ -272,15 +484,28 @@ class NetPGTrainer:
         self.iteration += 1
         rep = self.copies.batch_size[:-2]
         with torch.no_grad():
-            err = belief_error(self.copies) if self.consensus is not None else torch.zeros(rep)
+            if self.consensus is not None:
+                err = belief_error(self.copies)
+                err_rel = belief_error_relative(self.copies, error=err)
+            else:
+                err = err_rel = torch.zeros(rep, device=self.device)
+        env_steps = self._run_env_steps(batch)
+        env_steps = env_steps + self.pending_env_steps.to(env_steps.device)
+        self.pending_env_steps = torch.zeros_like(self.pending_env_steps)
+        self._check_growth(grad_norm, alpha)
         metrics = TensorDict(
             {
                 "reward": out["reward_estimate"].detach(),
                 "return_estimate": out["return_estimate"].detach(),
                 "grad_norm": grad_norm.detach(),
                 "belief_error": err,
-                "alpha": torch.full(rep, alpha),
-                "env_steps": batch["env_steps"].to(torch.float32),
+                "alpha": torch.full(rep, alpha, device=self.device),
+                "env_steps": env_steps,
+                "belief_error_rel": err_rel,
+                "cut_fraction": cut_fraction(
+                    batch.get("valid", None), batch.get("cut", None), rep, device=self.device
+                ),
+                "step_scale": scale.detach(),
             },
             batch_size=rep,
         )
