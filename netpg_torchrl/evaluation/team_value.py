@@ -16,7 +16,14 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["TeamValueEstimate", "evaluate_team_value", "discounted_team_returns"]
+from netpg_torchrl.evaluation.estimates import MeanEstimate, normal_quantile
+
+__all__ = [
+    "TeamValueEstimate",
+    "discounted_agent_returns",
+    "discounted_team_returns",
+    "evaluate_team_value",
+]
 
 NestedKey = str | tuple[str, ...]
 
@@ -32,6 +39,11 @@ class TeamValueEstimate:
         std_error: ``std / sqrt(n_episodes)`` (unbiased std; 0 for one episode).
         n_episodes: number of episodes averaged.
         returns: ``[n_episodes]`` per-episode discounted team returns.
+        agent_returns: ``[n_episodes, M]`` per-episode discounted return of each reward
+            entry (``M = N`` for ``[*B, N, 1]`` rewards: agent ``n``'s own return;
+            :func:`discounted_agent_returns`), or ``None`` when not computed. ``returns``
+            is their mean over ``M`` (up to float rounding).
+        confidence: the level of ``ci_low`` / ``ci_high`` (and of :attr:`agents`).
     """
 
     mean: float
@@ -40,6 +52,18 @@ class TeamValueEstimate:
     std_error: float
     n_episodes: int
     returns: torch.Tensor
+    agent_returns: torch.Tensor | None = None
+    confidence: float = 0.95
+
+    @property
+    def agents(self) -> MeanEstimate:
+        """Each agent's discounted value with its CI, shape ``[M]`` (see ``agent_returns``)."""
+        if self.agent_returns is None:
+            raise ValueError(
+                "this TeamValueEstimate holds no per-agent returns (agent_returns=None); "
+                "evaluate_team_value fills them."
+            )
+        return MeanEstimate.from_samples(self.agent_returns, confidence=self.confidence)
 
 
 def discounted_team_returns(
@@ -69,6 +93,32 @@ def discounted_team_returns(
     horizon = rollout.shape[-1]
     discount = gamma ** torch.arange(horizon, dtype=team_reward.dtype, device=team_reward.device)
     return (team_reward * alive * discount).sum(-1)
+
+
+def discounted_agent_returns(
+    rollout: TensorDictBase,
+    *,
+    gamma: float,
+    reward_key: NestedKey = ("agents", "reward"),
+    done_key: NestedKey = "done",
+) -> torch.Tensor:
+    """``sum_t gamma^t r_{n,t}`` per trajectory and reward entry ``n``: ``[*B, M]``.
+
+    ``M`` is the number of entries of one step's ``("next", reward_key)`` (``N`` for the
+    multi-agent convention ``[*B, T, N, 1]``: agent ``n``'s own discounted return; ``1``
+    for a team reward ``[*B, T, 1]``). Steps after the first ``("next", done_key)`` are
+    ignored, exactly as in :func:`discounted_team_returns`, whose value is the mean of
+    these over ``M``.
+    """
+    batch_dims = rollout.batch_dims
+    reward = rollout.get(("next", *_as_tuple(reward_key)))
+    done = rollout.get(("next", *_as_tuple(done_key)))
+    per_entry = reward.reshape(*rollout.shape, -1)  # [*B, T, M]
+    ended = done.reshape(*rollout.shape, -1).any(-1).to(torch.int64)
+    alive = (torch.cumsum(ended, dim=batch_dims - 1) - ended == 0).to(per_entry.dtype)
+    horizon = rollout.shape[-1]
+    discount = gamma ** torch.arange(horizon, dtype=per_entry.dtype, device=per_entry.device)
+    return (per_entry * (alive * discount).unsqueeze(-1)).sum(-2)
 
 
 def evaluate_team_value(
@@ -112,7 +162,8 @@ def evaluate_team_value(
         done_key: the (team-level) done entry that ends an episode.
 
     Returns:
-        a :class:`TeamValueEstimate`.
+        a :class:`TeamValueEstimate`; its ``agent_returns`` / ``agents`` hold each
+        agent's own discounted return and value (per-agent rewards, e.g. for a Nash gap).
     """
     if not (isinstance(n_episodes, int) and n_episodes >= 1):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}.")
@@ -130,7 +181,7 @@ def evaluate_team_value(
             raise ValueError(f"env has several reward keys {env.reward_keys}; pass reward_key=.")
         reward_key = env.reward_keys[0]
 
-    chunks = []
+    chunks, agent_chunks = [], []
     n_done = 0
     with (
         torch.random.fork_rng(devices=[]),
@@ -149,13 +200,17 @@ def evaluate_team_value(
                 rollout, gamma=gamma, reward_key=reward_key, done_key=done_key
             ).reshape(-1)
             chunks.append(returns)
+            agents = discounted_agent_returns(
+                rollout, gamma=gamma, reward_key=reward_key, done_key=done_key
+            )
+            agent_chunks.append(agents.reshape(returns.numel(), -1))
             n_done += returns.numel()
     env.close()
 
     returns = torch.cat(chunks)[:n_episodes].to(torch.float64).cpu()
     mean = float(returns.mean())
     std_error = float(returns.std() / math.sqrt(n_episodes)) if n_episodes > 1 else 0.0
-    z = float(torch.distributions.Normal(0.0, 1.0).icdf(torch.tensor(0.5 + confidence / 2)))
+    z = normal_quantile(confidence)
     return TeamValueEstimate(
         mean=mean,
         ci_low=mean - z * std_error,
@@ -163,6 +218,8 @@ def evaluate_team_value(
         std_error=std_error,
         n_episodes=n_episodes,
         returns=returns,
+        agent_returns=torch.cat(agent_chunks)[:n_episodes].to(torch.float64).cpu(),
+        confidence=float(confidence),
     )
 
 

@@ -13,15 +13,17 @@ from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead, sa
 from netpg_torchrl.modules.coupled_gaussian import CoupledGaussianHead
 from netpg_torchrl.modules.features import InventoryLinearFeatures, MLPFeatures, stack_module_params
 from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
-from netpg_torchrl.modules.policy import CoupledPolicy
+from netpg_torchrl.modules.policy import POLICY_VIEWS, CoupledPolicy, PolicyView
 
 __all__ = [
+    "POLICY_VIEWS",
     "BeliefInit",
     "CoupledCategoricalHead",
     "CoupledGaussianHead",
     "CoupledPolicy",
     "InventoryLinearFeatures",
     "MLPFeatures",
+    "PolicyView",
     "diagonal_mask",
     "find_agent_group",
     "grad_to_diagonal",

@@ -42,6 +42,8 @@ class CoupledCategoricalHead(nn.Module):
     #: what :meth:`act` returns besides ``action`` and ``log_prob`` (the policy writes
     #: each under ``(group, name)`` and declares it in its ``out_keys``)
     extra_outputs: tuple[str, ...] = ("logits",)
+    #: what :meth:`distribution_params` returns
+    distribution_keys: tuple[str, ...] = ("logits", "probs")
 
     def __init__(self, copies: TensorDictBase, *, features: nn.Module, coupled: bool = True):
         super().__init__()
@@ -67,6 +69,35 @@ class CoupledCategoricalHead(nn.Module):
             return self.features(true_parameters(self.copies), obs, nr)
         x = self.features(self.copies, obs, nr)  # [*R, *L, N_h, N_o, K]
         return own_coupled_logits(x)
+
+    def true_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """``z_n`` with every belief replaced by its owner's ``theta_j``: ``[*R, *L, N, K]``.
+
+        ``z_n = x_n - mellowmax_{j != n} x_j`` with ``x_j = f_{theta_j}(obs_j)`` (eq.
+        ``eq_policy`` at exact beliefs): what :meth:`acting_logits` returns for copies
+        built with ``make_belief_copies(true_parameters(copies), init="exact")``, computed
+        from the ``N`` true parameter sets instead of ``N x N`` copies. Independent
+        policies ignore beliefs, so there it equals :meth:`acting_logits`.
+        """
+        x = self.features(true_parameters(self.copies), obs, len(self.replication_shape))
+        return coupled_logits(x, dim=-2) if self.coupled else x
+
+    def distribution_params(
+        self, obs: torch.Tensor, *, exact_beliefs: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Each agent's softmax policy at ``obs``: ``logits`` and ``probs``, ``[*R, *L, N, K]``.
+
+        ``exact_beliefs=False``: agent ``i``'s own view ``z^i_i`` (:meth:`acting_logits`,
+        what :meth:`act` samples from); ``True``: :meth:`true_logits`. Draws no random
+        numbers; differentiable (wrap in ``torch.no_grad()`` to only read).
+        """
+        logits = self.true_logits(obs) if exact_beliefs else self.acting_logits(obs)
+        return {"logits": logits, "probs": torch.softmax(logits, dim=-1)}
+
+    @staticmethod
+    def torch_distribution(params: dict) -> torch.distributions.Distribution:
+        """``Categorical(logits=...)`` over the last dim: batch ``[*R, *L, N]``."""
+        return torch.distributions.Categorical(logits=params["logits"], validate_args=False)
 
     def holder_logits(self, obs: torch.Tensor) -> torch.Tensor:
         """``z^h_n`` for every holder ``h`` and agent ``n``: ``[*R, *L, N_h, N_n, K]``.

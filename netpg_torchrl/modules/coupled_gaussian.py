@@ -107,6 +107,8 @@ class CoupledGaussianHead(nn.Module):
     #: what :meth:`act` returns besides ``action`` and ``log_prob`` (the policy writes
     #: each under ``(group, name)`` and declares it in its ``out_keys``)
     extra_outputs: tuple[str, ...] = ("loc", "scale")
+    #: what :meth:`distribution_params` returns
+    distribution_keys: tuple[str, ...] = ("loc", "scale")
 
     def __init__(
         self,
@@ -196,6 +198,55 @@ class CoupledGaussianHead(nn.Module):
         loc = own_coupled_logits(x)
         log_std = _diag_agents(self._lanes_view(self.copies.get("log_std"), nl))
         return self._bound(loc, log_std.expand_as(loc))
+
+    def true_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mu_n, log sigma_n)`` with every belief replaced by its owner's parameters, ``[*R, *L, N, A]``.
+
+        ``mu_n = x_n - mellowmax_{j != n} x_j``, ``x_j = f_{theta_j}(obs_j)``, and
+        ``sigma_n`` from ``theta_n``'s own ``log_std`` (eq. ``eq_policy`` at exact
+        beliefs, the same bounds as :meth:`acting_params`): what :meth:`acting_params`
+        returns for copies built with ``make_belief_copies(true_parameters(copies),
+        init="exact")``. Independent policies ignore beliefs: equal to :meth:`acting_params`.
+        """
+        nr, nl = len(self.replication_shape), self._n_lane_dims(obs)
+        own = true_parameters(self.copies)
+        x = self.features(own.get("net"), obs, nr)  # [*R, *L, N, A]
+        loc = coupled_logits(x, dim=-2) if self.coupled else x
+        return self._bound(loc, self._lanes_view(own.get("log_std"), nl).expand_as(loc))
+
+    def distribution_params(
+        self, obs: torch.Tensor, *, exact_beliefs: bool = False
+    ) -> dict[str, torch.Tensor]:
+        """Each agent's Gaussian at ``obs``: ``loc`` and ``scale``, ``[*R, *L, N, A]``.
+
+        ``exact_beliefs=False``: agent ``i``'s own view (:meth:`acting_params`, what
+        :meth:`act` samples from); ``True``: :meth:`true_params`. For a bounded head these
+        are the parameters *before* squashing: the action is ``c + s * tanh(u)``,
+        ``u ~ N(loc, scale^2)`` (see :meth:`torch_distribution`). Draws no random
+        numbers; differentiable (wrap in ``torch.no_grad()`` to only read).
+        """
+        loc, log_std = self.true_params(obs) if exact_beliefs else self.acting_params(obs)
+        return {"loc": loc, "scale": torch.exp(log_std)}
+
+    def torch_distribution(self, params: dict) -> torch.distributions.Distribution:
+        """The action's distribution from :meth:`distribution_params`: batch ``[*R, *L, N]``, event ``[A]``.
+
+        ``Independent(Normal(loc, scale), 1)``; a bounded head's is that Normal pushed
+        through ``tanh`` and the affine map onto ``(low, high)`` (the density
+        :meth:`act` reports).
+        """
+        base = torch.distributions.Normal(params["loc"], params["scale"], validate_args=False)
+        if self.bounded:
+            c, s = (self.high + self.low) / 2, (self.high - self.low) / 2
+            base = torch.distributions.TransformedDistribution(
+                base,
+                [
+                    torch.distributions.TanhTransform(cache_size=1),
+                    torch.distributions.AffineTransform(c, s),
+                ],
+                validate_args=False,
+            )
+        return torch.distributions.Independent(base, 1, validate_args=False)
 
     def holder_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mu^h_n, log sigma^h_n)`` for every holder ``h``, agent ``n``: ``[*R, *L, N_h, N_n, A]``.

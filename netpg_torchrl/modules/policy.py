@@ -2,14 +2,22 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["CoupledPolicy"]
+__all__ = ["POLICY_VIEWS", "CoupledPolicy", "PolicyView"]
+
+#: Which policy :meth:`CoupledPolicy.action_distribution` reads: ``"played"``, what each
+#: agent acts with (its own parameters and its beliefs about the others), or ``"true"``,
+#: every belief replaced by the owners' parameters.
+PolicyView = Literal["played", "true"]
+POLICY_VIEWS: tuple[str, ...] = ("played", "true")
 
 
 class CoupledPolicy(TensorDictModuleBase):
@@ -35,6 +43,8 @@ class CoupledPolicy(TensorDictModuleBase):
 
     Sampling uses only ``generator`` (one uniform / normal per agent and step);
     under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it takes the mode.
+    :meth:`action_distribution` reads each agent's distribution (the played or the
+    true-parameter policy) without drawing from it.
 
     Args:
         head: a :class:`CoupledCategoricalHead` or :class:`CoupledGaussianHead`.
@@ -87,15 +97,101 @@ class CoupledPolicy(TensorDictModuleBase):
                 f"{sorted(map(str, tensordict.keys(True, True)))}. Set observation_key= to the env's key."
             )
         # Checked here, where the key is known: the feature maps can only name a default key.
+        return self._check_observation(obs, self.observation_key)
+
+    def _check_observation(self, obs: torch.Tensor, name) -> torch.Tensor:
         rep, n = self.head.replication_shape, self.head.n_agents
         nr = len(rep)
         if obs.ndim < nr + 2 or obs.shape[:nr] != rep or obs.shape[-2] != n:
             raise ValueError(
-                f"observation {self.observation_key!r} has shape {tuple(obs.shape)}; expected "
+                f"observation {name!r} has shape {tuple(obs.shape)}; expected "
                 f"[*replications={tuple(rep)}, *lanes, n_agents={n}, features]. Give the env a "
                 "batch size that starts with the replication dims of the parameter copies."
             )
         return obs
+
+    def action_distribution(
+        self, observation: torch.Tensor | TensorDictBase, view: PolicyView = "played"
+    ) -> TensorDict:
+        """Every agent's action distribution at ``observation``, without drawing anything.
+
+        Args:
+            observation: a tensor ``[*R, *B, N, d]`` shaped like the env's observation
+                (``*R`` the replication dims of the copies, ``*B`` any batch of
+                observations: the env's lanes, or states to read the policy at), a single
+                ``[N, d]`` observation (the same for every run), or a TensorDict holding
+                ``observation_key``.
+            view: ``"played"`` -- agent ``i``'s own parameters with its beliefs about the
+                others, the policy :meth:`forward` samples from (eq. ``eq_policy`` at the
+                copies ``hat(theta)^i``); ``"true"`` -- every belief replaced by the
+                owners' parameters, the policy ``pi_theta`` whose gradient the estimator
+                targets (what a head rebuilt with ``make_belief_copies(
+                true_parameters(copies), init="exact")`` plays). The two are equal for
+                independent policies, and equal up to float rounding whenever the beliefs
+                are exact.
+
+        Returns:
+            a TensorDict with batch size ``[*R, *B, N]``: ``"logits"`` and ``"probs"``
+            ``[..., K]`` for categorical heads (index ``k`` is action ``k``; for one-hot
+            specs the one-hot vector ``e_k``), ``"loc"`` and ``"scale"`` ``[..., A]`` for
+            Gaussian heads (before squashing for bounded ones: the action is
+            ``c + s * tanh(u)``, ``u ~ N(loc, scale^2)``; :meth:`torch_distribution` gives
+            the squashed distribution itself).
+
+        No random number is drawn (neither ``generator`` nor the global RNG advance),
+        so reading a policy in the middle of training leaves the run bit-identical. The
+        exploration type is ignored: this is the stochastic policy (its mode is the
+        argmax of ``probs`` / ``loc`` squashed). The output is differentiable in the
+        copies; wrap the call in ``torch.no_grad()`` to only read.
+        """
+        if view not in POLICY_VIEWS:
+            raise ValueError(
+                f"view={view!r} is not a policy view; use 'played' (each agent's own parameters "
+                "and beliefs: what it acts with) or 'true' (every belief replaced by the owners' "
+                "parameters)."
+            )
+        if isinstance(observation, TensorDictBase):
+            obs = self._observation(observation)
+        elif isinstance(observation, torch.Tensor):
+            obs = observation
+            rep, n = self.head.replication_shape, self.head.n_agents
+            if len(rep) and obs.ndim == 2 and obs.shape[0] == n:  # one [N, d] for every run
+                obs = obs.expand(*rep, *obs.shape)
+            obs = self._check_observation(obs, "observation")
+        else:
+            raise TypeError(
+                f"observation must be a tensor [*R, *B, N, d] or a TensorDict with "
+                f"{self.observation_key!r}, got {type(observation).__name__}."
+            )
+        params = self._distribution_head().distribution_params(obs, exact_beliefs=view == "true")
+        return TensorDict(params, batch_size=obs.shape[:-1])
+
+    def torch_distribution(
+        self, observation: torch.Tensor | TensorDictBase, view: PolicyView = "played"
+    ) -> torch.distributions.Distribution:
+        """:meth:`action_distribution` as a ``torch.distributions`` object, batch ``[*R, *B, N]``.
+
+        ``Categorical`` for categorical heads (over action indices), an
+        ``Independent`` Normal (tanh-squashed onto ``[low, high]`` for bounded heads)
+        with event ``[A]`` for Gaussian ones. Its ``sample`` uses the global RNG, not
+        ``generator``.
+        """
+        params = self.action_distribution(observation, view)
+        return self._distribution_head().torch_distribution(params.to_dict())
+
+    def _distribution_head(self) -> nn.Module:
+        # Look through action encoders (from_specs.EncodedActionHead holds the head as .head).
+        head = self.head
+        while not hasattr(head, "distribution_params") and isinstance(
+            getattr(head, "head", None), nn.Module
+        ):
+            head = head.head
+        if not hasattr(head, "distribution_params"):
+            raise TypeError(
+                f"{type(self.head).__name__} has no distribution_params(obs, exact_beliefs=): "
+                "action_distribution works with CoupledCategoricalHead and CoupledGaussianHead."
+            )
+        return head
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = self._observation(tensordict)
