@@ -50,6 +50,7 @@ from torchrl.objectives import IPPOLoss, MAPPOLoss, ValueEstimators
 from torchrl.record.loggers import Logger
 
 from netpg_torchrl.baselines.config import PPOConfig
+from netpg_torchrl.envs.newsvendor_math import check_device
 
 __all__ = [
     "EnvFactory",
@@ -252,19 +253,26 @@ def _check_algorithm(algorithm: str) -> Algorithm:
 
 
 @contextlib.contextmanager
-def _private_rng(state: list[torch.Tensor]) -> Iterator[None]:
-    """Run with the CPU RNG set to ``state[0]``; store the advanced state back; restore the global one.
+def _private_rng(state: list[torch.Tensor], device: torch.device | None = None) -> Iterator[None]:
+    """Run with the CPU RNG set to ``state[0]`` (and, for a CUDA ``device``, that device's
+    RNG set to ``state[1]``); store the advanced states back; restore the global ones.
 
     Network initialisation, action sampling and minibatch shuffling all draw from
-    torch's global generator; this keeps a run reproducible from ``cfg.seed`` without
-    leaving the caller's global RNG seeded.
+    torch's global generators (the CPU one, and on a GPU the device's one: sampling
+    there draws on the device); this keeps a run reproducible from ``cfg.seed``
+    without leaving the caller's global RNGs seeded.
     """
-    with torch.random.fork_rng(devices=[]):
+    cuda = device is not None and device.type == "cuda"
+    with torch.random.fork_rng(devices=[device.index] if cuda else []):
         torch.set_rng_state(state[0])
+        if cuda:
+            torch.cuda.set_rng_state(state[1], device)
         try:
             yield
         finally:
             state[0] = torch.get_rng_state()
+            if cuda:
+                state[1] = torch.cuda.get_rng_state(device)
 
 
 # ------------------------------------------------------------------------- trainer
@@ -310,9 +318,14 @@ class PPOTrainer:
         self.group = group
         self.logger = logger
         self._t0 = time.perf_counter()
+        self.device = check_device(cfg.device, name="PPOConfig.device")
         self._rng = [torch.Generator().manual_seed(cfg.seed).get_state()]
+        if self.device.type == "cuda":
+            self._rng.append(torch.Generator(device=self.device).manual_seed(cfg.seed).get_state())
 
         env = env_fn(n_envs=cfg.n_envs, seed=cfg.seed)
+        if env.device is not None and env.device != self.device:
+            env = env.to(self.device)  # specs, policy, storage and loss then agree
         # The collector rounds the batch up to whole env steps; keep cfg truthful.
         n_env = max(1, math.prod(env.batch_size))
         frames_per_batch = -(-cfg.frames_per_batch // n_env) * n_env
@@ -326,7 +339,7 @@ class PPOTrainer:
         self.env = TransformedEnv(
             env, RewardSum(in_keys=[reward_key], out_keys=[self._episode_reward_key])
         )
-        with _private_rng(self._rng):
+        with _private_rng(self._rng, self.device):
             self.policy = make_ppo_policy(self.env, cfg, group)
             self.critic = make_ppo_critic(
                 self.env, cfg, centralized=self.algorithm == "mappo", group=group
@@ -398,7 +411,7 @@ class PPOTrainer:
     def step(self) -> dict[str, float]:
         """One iteration: collect ``frames_per_batch`` frames, then ``num_epochs`` of PPO."""
         t_iter = time.perf_counter()
-        with _private_rng(self._rng):
+        with _private_rng(self._rng, self.device):
             batch = next(self._collector_iter)
             collect_time = time.perf_counter() - t_iter
             log = self._rollout_stats(batch)
@@ -419,7 +432,11 @@ class PPOTrainer:
         return log
 
     def update(self, batch: TensorDictBase) -> dict[str, float]:
-        """PPO update on a collected ``[*B, T]`` batch; returns minibatch-mean loss terms."""
+        """PPO update on a collected ``[*B, T]`` batch; returns minibatch-mean loss terms.
+
+        The minibatch loop reads nothing back to the host: each minibatch's terms stay
+        on the device and are read once, after the last epoch (one sync per update).
+        """
         cfg = self.cfg
         # GAE on the [B, T] layout: flattened data would be read as one trajectory.
         with torch.no_grad():
@@ -431,8 +448,8 @@ class PPOTrainer:
         self.buffer.empty()
         self.buffer.extend(batch.reshape(-1))
         n_minibatches = max(1, batch.numel() // cfg.minibatch_size)
-        sums: dict[str, float] = {}
-        n = 0
+        names: list[str] = []
+        values: list[torch.Tensor] = []  # 0-dim float64 on the device, read once below
         for _ in range(cfg.num_epochs):
             for _ in range(n_minibatches):
                 td_loss = self.loss(self.buffer.sample())
@@ -441,12 +458,19 @@ class PPOTrainer:
                 total.backward()
                 grad_norm = nn.utils.clip_grad_norm_(self.loss.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
-                terms = {k: float(v.detach().mean()) for k, v in td_loss.items() if v.numel()}
-                terms["grad_norm"] = float(grad_norm)
-                for k, v in terms.items():
-                    sums[k] = sums.get(k, 0.0) + v
-                n += 1
+                for k, v in td_loss.items():
+                    if v.numel():
+                        names.append(k)
+                        values.append(v.detach().mean().to(torch.float64))
+                names.append("grad_norm")
+                values.append(grad_norm.detach().to(torch.float64))
         self.last_loss_td = td_loss.detach()
+        # float32 -> float64 is exact, so these are the floats float(v) gave; summed in
+        # the same order, the means are those of the loop that read every minibatch.
+        sums: dict[str, float] = {}
+        for k, v in zip(names, torch.stack(values).tolist(), strict=True):
+            sums[k] = sums.get(k, 0.0) + v
+        n = cfg.num_epochs * n_minibatches
         return {k: v / n for k, v in sums.items()}
 
     def close(self) -> None:

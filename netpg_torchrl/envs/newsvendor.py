@@ -15,7 +15,11 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from netpg_torchrl.envs.batching import check_batch_size
-from netpg_torchrl.envs.newsvendor_math import newsvendor_step, validate_newsvendor_params
+from netpg_torchrl.envs.newsvendor_math import (
+    check_device,
+    newsvendor_step,
+    validate_newsvendor_params,
+)
 
 __all__ = ["NewsvendorEnv", "validate_newsvendor_params"]
 
@@ -93,7 +97,12 @@ class NewsvendorEnv(EnvBase):
         initial_inventory: every agent's inventory after a plain reset, ``>= 0``.
         max_steps: episode length for truncation, or ``None`` (never truncates).
         batch_size: batch of independent copies ``[*B]``.
-        device: torch device.
+        device: torch device (``"cpu"``, ``"cuda"``, ``"cuda:1"`` or ``"auto"``: CUDA when
+            available). On the CPU, bad actions and reset states raise a ``ValueError``
+            that names the key and the offending values. On any other device the same
+            checks run as asynchronous device asserts (``torch._assert_async``, with the
+            same message), so stepping and resetting make no host sync: a bad value then
+            surfaces as a ``RuntimeError`` at a later synchronisation point.
         seed: seed of :attr:`rng`; ``None`` seeds it non-deterministically.
         dtype: float dtype of inventories, observations and rewards.
     """
@@ -127,7 +136,9 @@ class NewsvendorEnv(EnvBase):
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ValueError(f"dtype must be a floating torch.dtype, got dtype={dtype!r}.")
         batch_size = check_batch_size(batch_size)
+        device = check_device(device)
         super().__init__(device=device, batch_size=batch_size)
+        self._sync_checks = device.type == "cpu"
         self.n_agents = int(n_agents)
         self.demand = float(demand)
         self.opportunity_cost = float(opportunity_cost)
@@ -198,6 +209,22 @@ class NewsvendorEnv(EnvBase):
             rng.manual_seed(int(seed))
         self.rng = rng
 
+    def to(self, device) -> NewsvendorEnv:
+        """Move the env (specs, :attr:`rng`, checks) to ``device``.
+
+        A generator cannot move between device types, so :attr:`rng` is rebuilt on the
+        new device from its initial seed (``rng.initial_seed()``): the random-action
+        stream restarts there. Collectors call this when their ``env_device`` differs.
+        """
+        device = check_device(device)
+        if device == self.device:
+            return self
+        out = super().to(device)
+        self._sync_checks = device.type == "cpu"
+        if self.rng is not None and self.rng.device != device:
+            self.rng = torch.Generator(device=device).manual_seed(self.rng.initial_seed())
+        return out
+
     def rand_action(self, tensordict: TensorDictBase | None = None) -> TensorDictBase:
         """Uniform random joint action drawn from :attr:`rng` (not the global RNG).
 
@@ -218,6 +245,19 @@ class NewsvendorEnv(EnvBase):
         return tensordict.update(out)
 
     # ---------------------------------------------------------------- helpers
+    def _require(self, ok: torch.Tensor, message) -> None:
+        """Raise ``ValueError(message())`` unless ``ok`` (a bool tensor) is all true.
+
+        On the CPU this reads ``ok`` (and builds the message, which may read the bad
+        values); elsewhere it is an asynchronous device assert with a fixed message, so
+        that the hot loop does not sync with the host.
+        """
+        if self._sync_checks:
+            if not bool(ok.all()):
+                raise ValueError(message())
+        else:
+            torch._assert_async(ok.all(), message(detail=False))
+
     def _observe(
         self, inventory: torch.Tensor, phase: torch.Tensor, step_count: torch.Tensor
     ) -> TensorDict:
@@ -282,17 +322,29 @@ class NewsvendorEnv(EnvBase):
                 f"state key 'phase' must be an integer tensor, got dtype {phase.dtype}."
             )
         inventory = inventory.to(self.dtype)
-        if not torch.isfinite(inventory).all():
-            raise ValueError("state key 'inventory' must be finite, got NaN or inf entries.")
-        if (inventory < 0).any():
-            raise ValueError(
-                f"state key 'inventory' must be >= 0, got a minimum of {inventory.min().item()}."
-            )
-        if ((phase < 0) | (phase >= N)).any():
-            raise ValueError(
-                f"state key 'phase' must be in {{0, ..., {N - 1}}} (t mod n_agents), got "
-                f"values in [{phase.min().item()}, {phase.max().item()}]."
-            )
+        self._require(
+            torch.isfinite(inventory),
+            lambda detail=True: "state key 'inventory' must be finite, got NaN or inf entries.",
+        )
+        self._require(
+            inventory >= 0,
+            lambda detail=True: (
+                "state key 'inventory' must be >= 0, got "
+                + (f"a minimum of {inventory.min().item()}." if detail else "a negative entry.")
+            ),
+        )
+        self._require(
+            (phase >= 0) & (phase < N),
+            lambda detail=True: (
+                f"state key 'phase' must be in {{0, ..., {N - 1}}} (t mod "
+                "n_agents), got "
+                + (
+                    f"values in [{phase.min().item()}, {phase.max().item()}]."
+                    if detail
+                    else "a value outside that range."
+                )
+            ),
+        )
         return inventory, phase.to(torch.int64)
 
     # ------------------------------------------------------------------ reset
@@ -311,7 +363,9 @@ class NewsvendorEnv(EnvBase):
         step_count = torch.zeros((*B, 1), dtype=torch.int64, device=self.device)
 
         reset_mask = None if tensordict is None else tensordict.get("_reset", None)
-        if reset_mask is not None and not bool(reset_mask.all()):
+        # off the CPU the merge below runs even for a full mask (same values, no sync)
+        partial = reset_mask is not None and (not self._sync_checks or not bool(reset_mask.all()))
+        if partial:
             # Partial reset: copies outside the mask keep the state they carry.
             # (When only "_reset" is passed, as in collectors' auto-resets, the
             # state is absent here and EnvBase.reset merges the kept entries back
@@ -352,11 +406,17 @@ class NewsvendorEnv(EnvBase):
                 f"{_ACTION_KEY} must be an integer tensor (int64 slot indices) of shape "
                 f"{list(expected)}, got dtype {action.dtype}."
             )
-        if ((action < 0) | (action >= N)).any():
-            raise ValueError(
-                f"{_ACTION_KEY} entries must be in {{0, ..., {N - 1}}}, got values in "
-                f"[{action.min().item()}, {action.max().item()}]."
-            )
+        self._require(
+            (action >= 0) & (action < N),
+            lambda detail=True: (
+                f"{_ACTION_KEY} entries must be in {{0, ..., {N - 1}}}, got "
+                + (
+                    f"values in [{action.min().item()}, {action.max().item()}]."
+                    if detail
+                    else "a value outside that range."
+                )
+            ),
+        )
         return action.to(torch.int64)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -28,7 +28,13 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-__all__ = ["NewsvendorParams", "newsvendor_reward", "newsvendor_step", "validate_newsvendor_params"]
+__all__ = [
+    "NewsvendorParams",
+    "check_device",
+    "newsvendor_reward",
+    "newsvendor_step",
+    "validate_newsvendor_params",
+]
 
 
 @dataclass(frozen=True)
@@ -170,3 +176,46 @@ def validate_newsvendor_params(
                 f"max_steps must be >= 1, got max_steps={max_steps}; pass a positive "
                 f"episode length or max_steps=None for no truncation."
             )
+
+
+def check_device(device, *, name: str = "device") -> torch.device:
+    """``device`` as a :class:`torch.device` that this machine can run on, or a ``ValueError`` naming ``name``.
+
+    Accepts a ``torch.device``, a string (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...) or
+    ``"auto"`` (``"cuda"`` when ``torch.cuda.is_available()``, else ``"cpu"``). A bare
+    ``"cuda"`` is pinned to the current CUDA device (``"cuda:0"`` by default), so that
+    tensors and ``torch.Generator`` objects made from it compare equal by device.
+    Shared by the newsvendor env, the TorchRL pipeline and the fused engine so that
+    all reject the same inputs with the same messages.
+    """
+    if isinstance(device, str) and device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if not isinstance(device, (str, torch.device)):
+        raise ValueError(
+            f"{name}={device!r} must be a torch.device or a string such as 'cpu', 'cuda', "
+            f"'cuda:0' or 'auto' (got a {type(device).__name__})."
+        )
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(
+            f"{name}={device!r} is not a torch device ({err}); use 'cpu', 'cuda', 'cuda:0' or 'auto'."
+        ) from None
+    if dev.type == "cpu":
+        return torch.device("cpu")
+    backend = getattr(torch, dev.type, None)
+    available = getattr(backend, "is_available", None)
+    if available is None or not available():
+        raise ValueError(
+            f"{name}={device!r}: no {dev.type} device is available on this machine "
+            f"(torch.{dev.type}.is_available() is False or unknown); use {name}='cpu', or "
+            f"{name}='auto' to take CUDA only when there is one."
+        )
+    count = getattr(backend, "device_count", lambda: 1)()
+    index = dev.index if dev.index is not None else getattr(backend, "current_device", lambda: 0)()
+    if index >= count:
+        raise ValueError(
+            f"{name}={device!r}: this machine has {count} {dev.type} device(s) "
+            f"(indices 0..{count - 1}); pick one of them."
+        )
+    return torch.device(dev.type, index)

@@ -37,6 +37,19 @@ fast ``exp`` range, only the acting view ``z^i_i`` (``N^2 K`` work per slot; eve
 holder's view of every agent is computed once per iteration, for the score).
 ``compile=True`` wraps the step in ``torch.compile``. Randomness comes from one
 ``torch.Generator``.
+
+**Devices.** ``device="cuda"`` keeps every tensor of the state, the queue and the
+outputs on the GPU, and the generator of the hot loop is a CUDA generator. The
+per-step kernel (:meth:`FusedNewsvendorNetPG.step`) then makes no host sync: it draws
+its uniforms on the device and reads no device value on the host. The bookkeeping of
+``_service`` (every ``update_every`` steps) does sync: it selects the slots and runs
+with ``nonzero`` (finished jobs, ready runs, free slots, the job order), tests whether
+any job waits, reads the slots' largest span (``fast``, one bool) and whether every run
+is done. The initial parameters are drawn on the CPU from ``torch.Generator().manual_seed(seed)``
+and then moved, so a CUDA engine starts from exactly the parameters of the CPU engine
+with the same seed (its rollouts then differ: the CUDA generator is another stream).
+With ``device="cpu"`` (the default) the CPU generator serves both, as before, and
+results are bit-identical to earlier versions.
 """
 
 from __future__ import annotations
@@ -48,7 +61,7 @@ import torch
 from tensordict import TensorDict
 
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
-from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, check_device
 from netpg_torchrl.functional.metrics import METRICS
 from netpg_torchrl.functional.policy import others_index
 from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
@@ -154,6 +167,9 @@ class FusedNewsvendorNetPG:
             the first steps then take a few seconds to compile).
         seed: seeds the engine's generator.
         dtype: float dtype of the state and parameters.
+        device: where the state, the parameters, the hot-loop generator and the
+            outputs of :meth:`run` live: ``"cpu"`` (default), ``"cuda"``, ``"cuda:1"``
+            or ``"auto"`` (CUDA when available); see "Devices" above.
     """
 
     def __init__(
@@ -177,7 +193,9 @@ class FusedNewsvendorNetPG:
         compile: bool = False,
         seed: int = 0,
         dtype: torch.dtype = torch.float32,
+        device: torch.device | str = "cpu",
     ):
+        self.device = dev = check_device(device)
         game = dict(
             n_agents=n_agents,
             demand=demand,
@@ -205,7 +223,9 @@ class FusedNewsvendorNetPG:
         self.scale = gradient_scale(self.gamma, unbiased_scale)
         self.update_every = int(update_every)
         self.dtype = dtype
-        self.g = torch.Generator().manual_seed(int(seed))
+        self.g = torch.Generator(device=dev).manual_seed(int(seed))
+        # the initial draws (parameters, beliefs) are made on the CPU, then moved
+        g_init = self.g if dev.type == "cpu" else torch.Generator().manual_seed(int(seed))
         C, R, N = len(self.specs), self.R, self.N
         B = self.B = C * R
 
@@ -223,43 +243,50 @@ class FusedNewsvendorNetPG:
                     _check_estimator(s.estimator)
                 except ValueError as err:
                     raise ValueError(f"spec {s.name!r}: {err}") from None
-        rep = lambda v, dt: torch.tensor(v, dtype=dt).repeat_interleave(R)  # noqa: E731
+        rep = lambda v, dt: torch.tensor(v, dtype=dt, device=dev).repeat_interleave(R)  # noqa: E731
         names = [s.estimator or estimator for s in self.specs]
-        self.coupled = rep([s.coupled for s in self.specs], torch.bool)
+        coupled_cpu = torch.tensor([s.coupled for s in self.specs]).repeat_interleave(R)
+        self.coupled = coupled_cpu.to(dev)
         self.alpha0 = rep([s.alpha0 for s in self.specs], torch.float64)
         self.beta = rep([s.beta for s in self.specs], torch.float64)
         self.est = rep([_ESTIMATOR_CODE[n] for n in names], torch.int64)
         self.period, self.w_table = self._weight_tables()
 
         # ---- parameters (standard layout first, then batch-last [N, N, K, 2, B])
-        theta = paper_parameters(B, N, std=init_std, generator=self.g, dtype=dtype)
-        copies = make_belief_copies(theta, init=belief_init, scale=init_std, generator=self.g)
+        theta = paper_parameters(B, N, std=init_std, generator=g_init, dtype=dtype)
+        copies = make_belief_copies(theta, init=belief_init, scale=init_std, generator=g_init)
         exact = make_belief_copies(theta, init="exact")
-        cpl = self.coupled.view(B, 1, 1, 1, 1)
+        cpl = coupled_cpu.view(B, 1, 1, 1, 1)
         th = torch.where(cpl, copies["theta"], exact["theta"])
-        self.theta = th.permute(1, 2, 3, 4, 0).contiguous()
-        self._oj = others_index(N)
-        self._any_coupled = bool(self.coupled.any())
+        self.theta = th.permute(1, 2, 3, 4, 0).contiguous().to(dev)
+        self._oj = others_index(N).to(dev)
+        self._any_coupled = bool(coupled_cpu.any())
         self.run_tables: SamplingTables = sampling_tables(self.theta, self.coupled, self.s_max)
         # gamma^(k/2) for k = 0, 1, ...: long enough that the last entries are 0 in float32
         n_disc = math.ceil(2 * 110.0 / -math.log(self.gamma)) + 1
         k = torch.arange(n_disc, dtype=torch.float64)
-        self._disc = torch.exp(k * (0.5 * math.log(self.gamma))).to(dtype)
+        self._disc = torch.exp(k * (0.5 * math.log(self.gamma))).to(device=dev, dtype=dtype)
 
         # ---- runs, the queue and the slots
         P = self.P = int(slots) if slots is not None else B
-        self.runs = RunState.zeros(N, B, dtype)
-        self.it = torch.zeros(B, dtype=torch.int64)  # finished iterations
+        self.runs = RunState.zeros(N, B, dtype, device=dev)
+        self.it = torch.zeros(B, dtype=torch.int64, device=dev)  # finished iterations
         self.queue = JobQueue(rep([_N_JOBS[n] for n in names], torch.int64), P)
-        self.slots = SlotState.zeros(N, P, dtype)
-        self.slot_len = torch.zeros(P, dtype=torch.int64)  # env steps of the slot's job
+        self.slots = SlotState.zeros(N, P, dtype, device=dev)
+        self.slot_len = torch.zeros(P, dtype=torch.int64, device=dev)  # env steps of the slot's job
         self.slot_tables = SamplingTables.zeros_like(self.run_tables, P)  # span 0: free
         self._fast = True
         self._step_fn = torch.compile(slot_step, dynamic=False) if compile else slot_step
         self._update_fn = torch.compile(update_math, dynamic=True) if compile else update_math
         self.global_steps = 0
         self.slot_steps = 0  # slot-steps computed (global steps x slots)
-        self.lane_steps = 0  # env steps that jobs used (what the algorithm needs)
+        # env steps that jobs used (what the algorithm needs), kept on the device
+        self._lane_steps = torch.zeros((), dtype=torch.int64, device=dev)
+
+    @property
+    def lane_steps(self) -> int:
+        """Env steps that finished jobs used (what the algorithm needs); reading it syncs."""
+        return int(self._lane_steps)
 
     # ------------------------------------------------------------------ the game
     @property
@@ -333,7 +360,7 @@ class FusedNewsvendorNetPG:
             [t.repeat(math.ceil(pmax / t.shape[0]), 1, 1)[:pmax] for t in tables], -1
         )  # [pmax, N, N, C]
         per_run = torch.tensor(periods).repeat_interleave(R)
-        return per_run, table.repeat_interleave(R, dim=-1)
+        return per_run.to(self.device), table.repeat_interleave(R, dim=-1).to(self.device)
 
     # ------------------------------------------------------------------ jobs and slots
     def _begin(self, idx: torch.Tensor) -> None:
@@ -347,8 +374,8 @@ class FusedNewsvendorNetPG:
         start state; each with a fresh ``T2 ~ Geom(1-gamma^1/2)``."""
         m = sl.numel()
         main = kinds == 0
-        T1 = sample_geometric(self.gamma, (m,), generator=self.g)
-        H = sample_geometric(self.gamma**0.5, (m,), generator=self.g)
+        T1 = sample_geometric(self.gamma, (m,), generator=self.g, device=self.device)
+        H = sample_geometric(self.gamma**0.5, (m,), generator=self.g, device=self.device)
         vi = (kinds - 1).clamp_min(0)
         st, rs = self.slots, self.runs
         st.inv[:, sl] = torch.where(main, self.s0, rs.v_inv[:, vi, runs])
@@ -380,7 +407,7 @@ class FusedNewsvendorNetPG:
         if idx.numel():
             rs.res[kinds, runs] = st.acc[idx]
             rs.steps.index_add_(0, runs, self.slot_len[idx])
-            self.lane_steps += int(self.slot_len[idx].sum())
+            self._lane_steps += self.slot_len[idx].sum()
             self.slot_tables.span[idx] = 0.0
         if updates:
             ready = q.ready()
@@ -409,7 +436,7 @@ class FusedNewsvendorNetPG:
 
     def step(self) -> None:
         """One global step of every slot."""
-        u = torch.rand(self.N, self.P, generator=self.g, dtype=self.dtype)
+        u = torch.rand(self.N, self.P, generator=self.g, dtype=self.dtype, device=self.device)
         self.slots = self._step_fn(
             self.slots,
             self._acting_tables(),
@@ -467,8 +494,9 @@ class FusedNewsvendorNetPG:
         """Plays one episode for every run and returns its gradient, ``[B, N, K, 2]``,
         without updating anything (for tests and diagnostics)."""
         self.play_episodes()
-        grads = self.gradients(torch.arange(self.B)).permute(3, 0, 1, 2)
-        self.queue.close(torch.arange(self.B))
+        every = torch.arange(self.B, device=self.device)
+        grads = self.gradients(every).permute(3, 0, 1, 2)
+        self.queue.close(every)
         return grads
 
     def _update(self, idx: torch.Tensor, record) -> None:
@@ -515,7 +543,9 @@ class FusedNewsvendorNetPG:
             )
         if bool((self.queue.need >= 0).any()):
             raise RuntimeError("set_parameters() needs every run idle (between run() calls).")
-        self.theta = theta.to(self.dtype).permute(1, 2, 3, 4, 0).contiguous()
+        self.theta = (
+            theta.to(device=self.device, dtype=self.dtype).permute(1, 2, 3, 4, 0).contiguous()
+        )
         self.run_tables = sampling_tables(self.theta, self.coupled, self.s_max)
 
     def parameters(self) -> torch.Tensor:
@@ -545,12 +575,12 @@ class FusedNewsvendorNetPG:
         metrics of :data:`netpg_torchrl.functional.metrics.METRICS` (``reward``: the main
         job's ``sum gamma^(k/2) r`` from ``s_T1``; ``return_estimate``: ``hat R``;
         ``grad_norm``, ``belief_error``, ``alpha``; ``env_steps``: the env steps that
-        iteration's jobs took).
+        iteration's jobs took). It lives on the engine's ``device``.
         """
         if n_iterations < 1:
             raise ValueError(f"n_iterations={n_iterations} must be >= 1.")
         T, B = int(n_iterations), self.B
-        out = {k: torch.zeros(T, B, dtype=torch.float64) for k in METRICS}
+        out = {k: torch.zeros(T, B, dtype=torch.float64, device=self.device) for k in METRICS}
         self._target = self.it + T
         first = self.it.clone()
         bar = None
@@ -572,5 +602,6 @@ class FusedNewsvendorNetPG:
             bar.close()
         C = len(self.specs)
         return TensorDict(
-            {k: v.view(T, C, self.R) for k, v in out.items()}, batch_size=[T, C, self.R]
+            {k: v.view(T, C, self.R) for k, v in out.items()},
+            batch_size=[T, C, self.R],
         )

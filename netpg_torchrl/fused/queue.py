@@ -22,8 +22,13 @@ class JobQueue:
     """Pending jobs ``[kind, run]``, per-run ``need`` counters and per-slot occupancy.
 
     Args:
-        n_jobs: ``[B]`` int in ``1 .. MAX_JOBS``: jobs per iteration of each run.
+        n_jobs: ``[B]`` int in ``1 .. MAX_JOBS``: jobs per iteration of each run. The
+            queue's tensors live on its device.
         n_slots: size of the slot pool.
+
+    Every method selects with ``nonzero`` and tests ``any()``: on a GPU each call syncs
+    with the host once or a few times; the engine calls them every ``update_every``
+    steps only.
     """
 
     def __init__(self, n_jobs: torch.Tensor, n_slots: int):
@@ -33,18 +38,18 @@ class JobQueue:
             )
         if n_slots < 1:
             raise ValueError(f"n_slots={n_slots} must be >= 1.")
-        B = n_jobs.numel()
+        B, dev = n_jobs.numel(), n_jobs.device
         self.n_jobs = n_jobs
         #: ``[B]``: jobs of the run's current iteration still out (``-1``: the run is idle).
-        self.need = torch.full((B,), -1, dtype=torch.int64)
+        self.need = torch.full((B,), -1, dtype=torch.int64, device=dev)
         #: ``[MAX_JOBS, B]``: job ``(kind, run)`` waits for a slot.
-        self.pending = torch.zeros(MAX_JOBS, B, dtype=torch.bool)
+        self.pending = torch.zeros(MAX_JOBS, B, dtype=torch.bool, device=dev)
         #: ``[P]``: the run whose job the slot holds (``-1``: free).
-        self.slot_run = torch.full((n_slots,), -1, dtype=torch.int64)
+        self.slot_run = torch.full((n_slots,), -1, dtype=torch.int64, device=dev)
         #: ``[P]``: the kind of the slot's job.
-        self.slot_kind = torch.zeros(n_slots, dtype=torch.int64)
+        self.slot_kind = torch.zeros(n_slots, dtype=torch.int64, device=dev)
         #: ``[P]``: the slot's value jobs are queued (always true for a value job).
-        self.spawned = torch.ones(n_slots, dtype=torch.bool)
+        self.spawned = torch.ones(n_slots, dtype=torch.bool, device=dev)
 
     def begin(self, runs: torch.Tensor) -> None:
         """Queue a fresh iteration (its main job) for ``runs``."""

@@ -48,10 +48,12 @@ class SlotState(NamedTuple):
     """``[N, P]`` float: ``s_{T1+1}``."""
 
     @classmethod
-    def zeros(cls, n_agents: int, n_slots: int, dtype: torch.dtype) -> SlotState:
-        """Every slot free (inactive), all zeros."""
-        f = lambda *s: torch.zeros(*s, dtype=dtype)  # noqa: E731
-        i = lambda *s: torch.zeros(*s, dtype=torch.int64)  # noqa: E731
+    def zeros(
+        cls, n_agents: int, n_slots: int, dtype: torch.dtype, device: torch.device | str = "cpu"
+    ) -> SlotState:
+        """Every slot free (inactive), all zeros, on ``device``."""
+        f = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
+        i = lambda *s: torch.zeros(*s, dtype=torch.int64, device=device)  # noqa: E731
         N, P = n_agents, n_slots
         return cls(
             inv=f(N, P),
@@ -59,8 +61,8 @@ class SlotState(NamedTuple):
             k=i(P),
             horizon=i(P),
             acc=f(P),
-            active=torch.zeros(P, dtype=torch.bool),
-            is_main=torch.zeros(P, dtype=torch.bool),
+            active=torch.zeros(P, dtype=torch.bool, device=device),
+            is_main=torch.zeros(P, dtype=torch.bool, device=device),
             s_t1=f(N, P),
             p_t1=i(P),
             a_t1=i(N, P),
@@ -90,8 +92,8 @@ class SamplingTables(NamedTuple):
 
     @classmethod
     def zeros_like(cls, tables: SamplingTables, n: int) -> SamplingTables:
-        """Tables of the same dtypes and leading shapes with a last dim of ``n``, all zeros."""
-        return cls(*(torch.zeros(*t.shape[:-1], n, dtype=t.dtype) for t in tables))
+        """Tables of the same dtypes, devices and leading shapes with a last dim of ``n``, all zeros."""
+        return cls(*(torch.zeros(*t.shape[:-1], n, dtype=t.dtype, device=t.device) for t in tables))
 
 
 class RunState(NamedTuple):
@@ -114,14 +116,19 @@ class RunState(NamedTuple):
     """``[B]`` int: env steps the iteration's finished jobs took."""
 
     @classmethod
-    def zeros(cls, n_agents: int, n_runs: int, dtype: torch.dtype) -> RunState:
+    def zeros(
+        cls, n_agents: int, n_runs: int, dtype: torch.dtype, device: torch.device | str = "cpu"
+    ) -> RunState:
+        """Every run at the start of an iteration, all zeros, on ``device``."""
         N, B = n_agents, n_runs
+        f = lambda *s: torch.zeros(*s, dtype=dtype, device=device)  # noqa: E731
+        i = lambda *s: torch.zeros(*s, dtype=torch.int64, device=device)  # noqa: E731
         return cls(
-            res=torch.zeros(3, B, dtype=dtype),
-            s_t1=torch.zeros(N, B, dtype=dtype),
-            a_t1=torch.zeros(N, B, dtype=torch.int64),
-            r_t1=torch.zeros(B, dtype=dtype),
-            v_inv=torch.zeros(N, 2, B, dtype=dtype),
-            v_phase=torch.zeros(2, B, dtype=torch.int64),
-            steps=torch.zeros(B, dtype=torch.int64),
+            res=f(3, B),
+            s_t1=f(N, B),
+            a_t1=i(N, B),
+            r_t1=f(B),
+            v_inv=f(N, 2, B),
+            v_phase=i(2, B),
+            steps=i(B),
         )

@@ -140,6 +140,7 @@ def build_fused_engine(cfg: NetPGConfig):
         belief_init=cfg.belief_init,
         unbiased_scale=cfg.unbiased_scale,
         seed=cfg.seed,
+        device=cfg.device,
     )
 
 
@@ -255,7 +256,7 @@ class FusedBackend:
         """
         first = self.trainer.it.clone()
         self._it_at_stop = None
-        metrics = self.trainer.run(_check_n(n), progress=progress)[:, 0]  # [n, C=1, R] -> [n, R]
+        metrics = self.trainer.run(_check_n(n), progress=progress)[:, 0].cpu()  # [n, C=1, R] -> [n, R]
         done = n
         if self._it_at_stop is not None:
             done = max(0, min(int((self._it_at_stop - first).min()), n))

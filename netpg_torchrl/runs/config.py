@@ -204,6 +204,8 @@ class NetPGConfig:
     """every agent's inventory at reset, >= 0."""
     unbiased_scale: bool = True
     """scale the gradient by 1/(1-gamma): unbiased for grad u_i when beliefs are exact (see NetPGLoss)."""
+    device: str = "cpu"
+    """torch device of the run: "cpu" (default), "cuda", "cuda:1" or "auto" (CUDA when available)."""
 
     def __post_init__(self) -> None:
         self.n_agents = _check_int("n_agents", self.n_agents, 2)
@@ -233,6 +235,10 @@ class NetPGConfig:
             if name != "n_agents":
                 setattr(self, name, float(getattr(game, name)))
         self.unbiased_scale = _check_bool("unbiased_scale", self.unbiased_scale)
+        if not isinstance(self.device, str):
+            raise ValueError(
+                f"device={self.device!r} must be a string such as 'cpu', 'cuda', 'cuda:1' or 'auto'."
+            )
         if self.policy == "coupled":
             # Build the graph once so a topology that breaks Assumption 1 fails here,
             # naming the fields, instead of deep inside the builder.

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import numbers
+from collections.abc import Mapping
 from typing import Literal
 
 import torch
 
 from netpg_torchrl.collectors.two_horizon import Estimator, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
-from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
+from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, check_device
 from netpg_torchrl.graphs import graph_from_name
 from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_parameters
 from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead
@@ -20,7 +21,14 @@ from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
-__all__ = ["MAX_SEED", "check_count", "check_seed", "make_newsvendor_netpg", "seed_streams"]
+__all__ = [
+    "MAX_SEED",
+    "check_count",
+    "check_device",
+    "check_seed",
+    "make_newsvendor_netpg",
+    "seed_streams",
+]
 
 PolicyKind = Literal["coupled", "independent"]
 
@@ -55,10 +63,32 @@ def check_count(value: int, name: str) -> int:
     return int(value)
 
 
-def seed_streams(seed: int, names: tuple[str, ...]) -> dict[str, torch.Generator]:
-    """One generator per named random stream, derived from ``seed`` (no global RNG)."""
+def seed_streams(
+    seed: int,
+    names: tuple[str, ...],
+    *,
+    device: torch.device | str | Mapping[str, torch.device | str] = "cpu",
+) -> dict[str, torch.Generator]:
+    """One generator per named random stream, derived from ``seed`` (no global RNG).
+
+    Stream ``k`` of ``names`` is seeded with ``seed * 1_000_003 + k`` whatever its device.
+    ``device``: where every stream draws, or a mapping ``{name: device}`` for some of
+    them (the others stay on the CPU). A generator must live on the device of the
+    tensors it fills: e.g. the actions and horizons of a CUDA pipeline.
+    """
     seed = check_seed(seed)
-    return {n: torch.Generator().manual_seed(seed * _STRIDE + i) for i, n in enumerate(names)}
+    if isinstance(device, Mapping):
+        unknown = sorted(set(device) - set(names))
+        if unknown:
+            raise ValueError(f"device names streams {unknown} that are not in names={names}.")
+        devices = {n: check_device(device.get(n, "cpu"), name=f"device[{n!r}]") for n in names}
+    else:
+        dev = check_device(device)
+        devices = dict.fromkeys(names, dev)
+    return {
+        n: torch.Generator(device=devices[n]).manual_seed(seed * _STRIDE + i)
+        for i, n in enumerate(names)
+    }
 
 
 def make_newsvendor_netpg(
@@ -81,6 +111,7 @@ def make_newsvendor_netpg(
     inventory_cost: float = 0.1,
     initial_inventory: float = 1.0,
     unbiased_scale: bool = True,
+    device: torch.device | str = "cpu",
 ) -> NetPGTrainer:
     """The TorchRL pipeline for one configuration, ``n_replications`` runs as a batch dim.
 
@@ -90,11 +121,18 @@ def make_newsvendor_netpg(
     ``initial_inventory``) form one :class:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams`,
     which validates them before anything is built. The keywords are those of
     :class:`~netpg_torchrl.runs.config.NetPGConfig` (a test keeps them in sync).
+
+    ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"auto"``): where the env, the
+    parameter copies, the loss and the ``actions`` / ``horizons`` generators live. The
+    initial parameters and beliefs are drawn on the CPU (their generators stay there)
+    and then moved, so every device starts from the same parameters for one ``seed``;
+    the rollouts then differ between devices (a CUDA generator is another stream).
     """
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
     n_replications = check_count(n_replications, "n_replications")
     seed = check_seed(seed)
+    device = check_device(device)
     game = NewsvendorParams(
         n_agents=n_agents,
         demand=demand,
@@ -102,21 +140,32 @@ def make_newsvendor_netpg(
         inventory_cost=inventory_cost,
         initial_inventory=initial_inventory,
     )
-    g = seed_streams(seed, ("init", "beliefs", "actions", "horizons"))
+    g = seed_streams(
+        seed,
+        ("init", "beliefs", "actions", "horizons"),
+        device={"actions": device, "horizons": device},
+    )
     theta = paper_parameters(n_replications, n_agents, std=init_std, generator=g["init"])
     coupled = policy == "coupled"
     copies = make_belief_copies(
         theta, init=belief_init if coupled else "exact", scale=init_std, generator=g["beliefs"]
     )
+    if device.type != "cpu":
+        copies = copies.to(device)
     head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
     actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
     env = NewsvendorEnv(
-        **dataclasses.asdict(game), batch_size=[n_replications, lanes_for(estimator)], seed=seed
+        **dataclasses.asdict(game),
+        batch_size=[n_replications, lanes_for(estimator)],
+        seed=seed,
+        device=device,
     )
     collector = TwoHorizonCollector(
         env, actor, gamma=gamma, estimator=estimator, generator=g["horizons"]
     )
     loss = NetPGLoss(actor, estimator=estimator, gamma=gamma, unbiased_scale=unbiased_scale)
+    if device.type != "cpu":
+        loss.to(device)  # its buffers (the gradient scale); the copies are there already
     consensus = None
     if coupled:
         graph = graph_from_name(topology, n_agents, period=period)
