@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import PettingZooWrapper, SerialEnv, TransformedEnv, VmasEnv
 
-from netpg_torchrl.collectors import TwoHorizonCollector
+from netpg_torchrl.collectors import TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorParallelEnv
 from netpg_torchrl.envs.batching import ReshapeBatch, make_batched_env
 from netpg_torchrl.evaluation import evaluate_runs
@@ -72,16 +72,25 @@ def test_short_netpg_run_on_a_pettingzoo_env(capsys):
 
 def test_terminating_pettingzoo_env_is_reset_and_invalid_samples_flagged():
     # max_cycles=4: PettingZoo refuses to step a finished episode, so the collector
-    # must reset it; samples with T1 >= 4 have no state at T1.
+    # must reset it. It truncates (not terminates) at 4 steps and cannot be reset to a
+    # state, so by default a sample whose T1 + T2 window reaches the limit is cut and
+    # dropped; truncation="terminate" (the old, biased treatment) keeps the windows
+    # cut short and only flags samples with no state at T1.
     env = make_batched_env(_spread_fn, (6, 1), seed=0)
     policy = make_coupled_policy(env, n_replications=6, num_cells=(8,))
-    collector = TwoHorizonCollector(
-        env, policy, gamma=0.9, estimator="q", group="agent", generator=torch.Generator()
-    )
-    for _ in range(3):
-        batch = collector.collect()
-        assert torch.equal(batch["valid"], batch["T1"] < 4)
-        assert int(batch["env_steps"].max()) <= 4  # stops once every lane is done
+    for mode in ("auto", "terminate"):
+        collector = TwoHorizonCollector(
+            env, policy, gamma=0.9, estimator="q", group="agent", generator=torch.Generator(),
+            truncation=mode,
+        )  # fmt: skip
+        for _ in range(3):
+            batch = collector.collect()
+            if mode == "auto":
+                assert torch.equal(batch["cut"], batch["T1"] + batch["T2"][:, 0] >= 4)
+                assert torch.equal(batch["valid"], ~batch["cut"])
+            else:
+                assert torch.equal(batch["valid"], batch["T1"] < 4)
+            assert int(batch["env_steps"].max()) <= 4  # stops once every lane is done
     env.close()
 
 
@@ -228,7 +237,8 @@ def test_a_learned_baseline_as_postproc_is_taken_over_with_a_warning():
     from netpg_torchrl.objectives.learned_baseline import LearnedBaseline
     from netpg_torchrl.trainers.netpg import NetPGTrainer
 
-    reference = _lb_trainer(baseline_warmup=0).train(3)
+    # the 0.1 recipe's NetPGTrainer below takes the paper's plain step alpha0 / t^beta
+    reference = _lb_trainer(baseline_warmup=0, step_rule="plain", alpha0=0.1).train(3)
     parts = _lb_trainer(baseline_warmup=0)
     old = parts.baseline
     obs_dim = parts.collector.env.observation_spec[old.observation_key].shape[-1]
@@ -267,3 +277,24 @@ def test_trainer_state_and_trainer_must_agree_on_the_baseline():
             alpha0=0.1,
             baseline_optimizer=torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0),
         )
+
+
+def test_t1_draws_truncation_and_device_reach_the_collector():
+    kw = dict(n_replications=2, gamma=0.6, policy_kwargs={"num_cells": (4,)}, verbose=False)
+    trainer = make_dropin_netpg(_finite_fn, estimator="advantage", t1_draws=3, **kw)
+    assert trainer.collector.env.batch_size == (2, lanes_for("advantage", 3)) == (2, 4)
+    batch = trainer.collector.collect()
+    assert batch.batch_size == (2, 3)  # one sample per draw
+    assert trainer.step()["env_steps"].shape == (2,)
+    naive = make_dropin_netpg(_finite_fn, truncation="terminate", **kw)
+    assert naive.collector.truncation == "terminate"
+    with pytest.raises(ValueError, match="truncation"):
+        make_dropin_netpg(_finite_fn, truncation="cut", **kw)
+    with pytest.raises(ValueError, match="t1_draws"):
+        make_dropin_netpg(_newsvendor_fn, estimator="learned_baseline", t1_draws=2, **kw)
+    with pytest.raises(ValueError, match="device"):
+        make_dropin_netpg(_finite_fn, device="tpu", **kw)
+    # device="cpu" given explicitly is the default, bit for bit
+    a = make_dropin_netpg(_finite_fn, **kw).train(2)
+    b = make_dropin_netpg(_finite_fn, device="cpu", **kw).train(2)
+    assert (a == b).all()

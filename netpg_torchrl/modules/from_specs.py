@@ -328,6 +328,7 @@ def make_coupled_policy(
     belief_scale: float = 0.1,
     init_generator: torch.Generator | None = None,
     generator: torch.Generator | None = None,
+    device: torch.device | str | None = None,
 ) -> CoupledPolicy:
     """A :class:`CoupledPolicy` for ``env``'s agent group, ``n_replications`` independent copies.
 
@@ -352,7 +353,9 @@ def make_coupled_policy(
             ``"zeros"`` as in :func:`~netpg_torchrl.modules.make_belief_copies`
             (with ``scale=belief_scale``). Gaussian ``log_std`` beliefs start exact.
         init_generator: source of the initial parameters and beliefs (default: seed 0).
-        generator: the policy's action sampling stream.
+        generator: the policy's action sampling stream (it must live on ``device``).
+        device: where the copies go; they are drawn on the CPU from ``init_generator``
+            and then moved, so every device starts from the same parameters.
     """
     if n_replications < 1:
         raise ValueError(f"n_replications={n_replications} must be >= 1.")
@@ -380,19 +383,23 @@ def make_coupled_policy(
         generator=g,
         last_layer_scale=last_layer_scale,
     )
+    if device is not None:
+        net = net.to(device)
     features = MLPFeatures(template)
     if kind == "continuous":
         if not init_std > 0:
             raise ValueError(f"init_std={init_std} must be positive.")
-        log_std = torch.full((n_replications, n_agents, n_agents, n_out), math.log(init_std))
+        log_std = torch.full(
+            (n_replications, n_agents, n_agents, n_out), math.log(init_std), device=device
+        )
         copies = TensorDict(
             {"net": net, "log_std": log_std}, batch_size=[n_replications, n_agents, n_agents]
         )
         low = high = None
         if isinstance(spec, Bounded):
             index = (0,) * nb
-            low = spec.space.low[index].to(torch.float32)
-            high = spec.space.high[index].to(torch.float32)
+            low = spec.space.low[index].to(device=device, dtype=torch.float32)
+            high = spec.space.high[index].to(device=device, dtype=torch.float32)
         head = CoupledGaussianHead(
             copies,
             features=features,

@@ -39,7 +39,7 @@ from typing import Any, Literal
 
 from torchrl.envs import EnvBase
 
-from netpg_torchrl.collectors.two_horizon import TwoHorizonCollector, lanes_for
+from netpg_torchrl.collectors.two_horizon import Truncation, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.batching import (
     BATCHED_MODES,
     EnvFn,
@@ -54,7 +54,7 @@ from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_poli
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline, LearnedBaselineLoss
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
-from netpg_torchrl.trainers.newsvendor import check_count, seed_streams
+from netpg_torchrl.trainers.newsvendor import check_count, check_device, seed_streams
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
 __all__ = [
@@ -71,9 +71,45 @@ DROPIN_ESTIMATORS: tuple[str, ...] = ("q", "advantage", "td", "learned_baseline"
 
 
 def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> tuple[str, str]:
-    """``(estimator, reason)`` for ``env``; raises if a requested one cannot run on it."""
+    """``(estimator, reason)`` for ``env``; raises if a requested one cannot run on it.
+
+    The reason and the errors name the user's env, the class ``env_fn`` returns, not
+    the library's wrappers around it: they look through ``TransformedEnv`` layers and
+    a ``SerialEnv`` / ``ParallelEnv`` stack (its sub-env class read from the metadata
+    TorchRL took from a first instance, its factory named), e.g.
+    ``PettingZooWrapper (from env_fn make_env, stacked in a SerialEnv)``.
+    """
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.batched_envs import BatchedEnvBase
+
+    inner, layers = env, []
+    while isinstance(inner, TransformedEnv):
+        layers.append("TransformedEnv")
+        inner = inner.base_env
+    if isinstance(inner, BatchedEnvBase):
+        layers.append(type(inner).__name__)
+        # Read through __dict__: attribute lookups on an unstarted batched env recurse.
+        envs, meta = inner.__dict__.get("_envs"), inner.__dict__.get("meta_data")
+        meta = meta[0] if isinstance(meta, list) else meta
+        if envs:
+            user = type(envs[0]).__name__
+        else:
+            user = str(meta.env_str).split("(", 1)[0] if meta is not None else "the sub-env"
+        fn = getattr((inner.__dict__.get("create_env_fn") or [None])[0], "__name__", None)
+        made = f"from env_fn {fn}, " if fn and fn != "<lambda>" else ""
+        name = f"{user} ({made}stacked in a {layers[-1]})"
+        inner_restorable = bool(getattr(meta, "supports_set_state", False))
+    else:
+        user = name = type(inner).__name__
+        inner_restorable = supports_reset_to_state(inner)
     restorable = supports_reset_to_state(env)
-    name = type(getattr(env, "base_env", env)).__name__
+    hint = ""
+    if not restorable and inner_restorable and layers:
+        hint = (
+            f"{user} can be reset to a saved state, but the {' / '.join(layers)} batching it "
+            "does not forward reset-to-state: let env_fn accept batch_size= and build the "
+            "batch itself"
+        )
     if estimator is None:
         if restorable:
             return "advantage", (
@@ -81,28 +117,23 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
                 "hat Q - hat V (the advantage estimate, eq_r_info_1; hat V from a value rollout "
                 "restarted at s_T1) is available"
             )
+        why = hint or f"{name} cannot be reset to a saved state"
         return "learned_baseline", (
-            f"{name} cannot be reset to a saved state (no value rollouts from s_T1 for the "
-            "advantage/TD estimators); using hat Q - b(s_T1) with a learned state-value "
-            "baseline (b is evaluated before it is fitted on the batch). With exact beliefs it "
-            "adds no bias, by the policy gradient theorem with a state baseline (Lemma "
-            "lem_pg_def); with inexact beliefs the baseline no longer cancels exactly. It has "
+            f"{why} (no value rollouts from s_T1 for the advantage/TD estimators); using "
+            "hat Q - b(s_T1) with a learned state-value baseline (b is evaluated before it is "
+            "fitted on the batch). With exact beliefs it adds no bias, by the policy gradient "
+            "theorem with a state baseline (Lemma lem_pg_def); with inexact beliefs the baseline "
+            "no longer cancels exactly. It has "
             "lower variance than plain 'q' once b tracks V"
         )
     if estimator not in DROPIN_ESTIMATORS:
         raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
     if estimator in ("advantage", "td") and not restorable:
-        hint = ""
-        base = getattr(env, "base_env", None)
-        if base is not None and supports_reset_to_state(base):
-            hint = (
-                f" Its base env {type(base).__name__} can, but the reshaping TransformedEnv does "
-                "not forward reset-to-state: let env_fn accept batch_size= and build it directly."
-            )
+        where = f"the batched env built from {name}" if hint else name
         raise ValueError(
-            f"estimator={estimator!r} needs value rollouts from a saved state, but {name} cannot be "
-            "reset to one (_supports_set_state / state_keys). Use estimator='learned_baseline' or "
-            f"'q'.{hint}"
+            f"estimator={estimator!r} needs value rollouts from a saved state, but {where} cannot "
+            "be reset to one (_supports_set_state / state_keys). Use estimator='learned_baseline' "
+            f"or 'q'.{' ' + hint + '.' if hint else ''}"
         )
     return estimator, "requested"
 
@@ -123,8 +154,11 @@ def make_dropin_netpg(
     samples_per_run: int = 1,
     estimator: DropinEstimator | None = None,
     gamma: float = 0.9,
-    alpha0: float = 0.1,
+    alpha0: float | None = None,
     beta: float = 0.5,
+    step_rule: Literal["normalized", "plain"] = "normalized",
+    max_grad_norm: float | None = None,
+    growth_warning: float | None = 10.0,
     coupled: bool = True,
     group: str | None = None,
     topology: str = "tv_star",
@@ -136,6 +170,9 @@ def make_dropin_netpg(
     baseline_kwargs: dict[str, Any] | None = None,
     baseline_warmup: int = 1,
     unbiased_scale: bool = True,
+    truncation: Truncation = "auto",
+    t1_draws: int = 1,
+    device: str = "cpu",
     verbose: bool = True,
 ) -> NetPGTrainer:
     """The NetPG pipeline on ``env_fn``'s env, ``n_replications`` independent runs in one batch.
@@ -147,7 +184,31 @@ def make_dropin_netpg(
         samples_per_run: ``M`` two-horizon samples per run and iteration, averaged
             by the loss (``1`` is the paper's Algorithm ``alg_est_PG``).
         estimator: see the module docstring; ``None`` picks one and prints why.
-        gamma, alpha0, beta: discount and step sizes ``alpha_t = alpha0 / t^beta``.
+        gamma: the discount.
+        alpha0, beta, step_rule: the step sizes, ``alpha_t = alpha0 / t^beta``. With
+            ``step_rule="normalized"`` (the default) the step is
+            ``(alpha_t / s_t) hat(nabla)_i u_i``, ``s_t`` the running RMS of the earlier
+            iterations' non-zero gradient norms of the run (metric ``step_scale``; at
+            least ``grad_norm_t / 10``, so no step is longer than ``10 alpha_t``), so
+            ``alpha0`` is a length in parameter space (about how far an agent's
+            parameters move at ``t = 1``) and the same default suits envs with rewards of
+            any scale; ``alpha0=None`` gives ``0.2``. ``step_rule="plain"`` is the
+            paper's eq. ``eq_pg`` exactly (``alpha0=None``: the former default ``0.1``,
+            which on ``FiniteMarkovPotentialGame(n_agents=8, n_states=2, n_actions=4)``,
+            4 runs, drove the mean gradient norm from 9.2 to 1120 in 7 iterations while
+            the normalised default kept it within 9.2-62 over 20; under the plain rule
+            the right ``alpha0`` scales with ``1 / (reward scale)``). An explicit
+            ``alpha0`` is read under ``step_rule``: code tuned for the former default
+            keeps its numbers with ``step_rule="plain"``. Convergence (Theorems ``thm_as_con`` /
+            ``thm_rate``) is proved for the plain rule with ``beta`` in ``(1/2, 1)``
+            (``1/2`` for the rate, the default here); the normalised rule keeps it under
+            the condition that ``s_t`` stays within fixed positive bounds (see
+            :mod:`netpg_torchrl.functional.schedule`).
+        max_grad_norm: clip each agent's (scaled) gradient to this norm; ``None``
+            (default) does not clip. Clipping biases the step whenever it binds.
+        growth_warning: warn (once) when the run-averaged gradient norm jumps this many
+            times above the geometric mean of its previous 4 iterations, naming the step
+            size (see :class:`NetPGTrainer`); ``None`` turns it off.
         coupled: ``False`` for independent policies (no beliefs, no consensus).
         group: the agent group (default: the env's only one).
         topology, period, weights: the communication graph and consensus weights.
@@ -155,17 +216,49 @@ def make_dropin_netpg(
             init) and seeds the env(s) (sub-env k of a stacked env gets seed + k).
         batched: how to stack an unbatched env.
         policy_kwargs: forwarded to :func:`~netpg_torchrl.modules.make_coupled_policy`
-            (``num_cells``, ``init_std``, ``belief_init``, ...).
+            (``num_cells``, ``init_std``, ``belief_init``, ...). The head is an MLP
+            (64x64 by default): it can represent policies a linear head cannot, at the
+            price of many more parameters per agent for the consensus to carry, so beliefs
+            trail the owners' parameters by more in absolute terms. Issue 16 measured
+            belief errors 6.5-7.8 at the start and 1.3-1.5 after ~100 iterations with
+            64x64 heads on an 8-agent finite game, against 0.39 -> 0.12 with a linear
+            head (``num_cells=()``). Much of that gap is the parameters' scale: on
+            ``FiniteMarkovPotentialGame(n_agents=8, n_states=2, n_actions=4)`` (4 runs,
+            default steps) ``belief_error`` went 9.5 -> 5.6 (MLP) and 0.19 -> 0.71
+            (linear) over 16 iterations, ``belief_error_rel`` (the error over the
+            owners' mean parameter norm) 1.30 -> 0.76 and 0.97 -> 0.74. Compare heads on
+            ``belief_error_rel``; prefer a linear head when the observations already
+            separate the states (e.g. one-hot states of a tabular game), an MLP when the
+            policy needs features the observations do not give linearly.
         baseline_kwargs: forwarded to :class:`LearnedBaseline` (``lr``, ``num_cells``, ...).
         baseline_warmup: batches collected only to fit the learned baseline before
             training (no policy step), so that the first updates already subtract
             the return's mean instead of ``b = 0``. Data from earlier batches, so ``b``
             does not depend on the batch it is subtracted from; each costs one
-            iteration's env steps.
+            iteration's env steps, counted in the first iteration's ``env_steps``
+            (:meth:`NetPGTrainer.fit_baseline`).
         unbiased_scale: multiply the gradient by ``1/(1-gamma)`` (see :class:`NetPGLoss`:
             unbiased for ``nabla_i u_i`` when beliefs are exact) or use the literal
             eq. ``eq_def_sg``.
+        truncation: what a time-limit truncation does to a sample (see
+            :mod:`netpg_torchrl.collectors.truncation`): ``"auto"`` (default) lifts a
+            TorchRL ``StepCounter`` limit for the rollout, continues a truncated lane from
+            its own state where the env can be reset to one (both exact for
+            time-homogeneous Markov envs), and otherwise drops the cut sample (biased
+            towards early states: the ``cut_fraction`` metric and a warning say how
+            many). ``"terminate"`` is the old, biased treatment.
+        t1_draws: ``D`` independent first horizons per main trajectory, each with its own
+            ``T2`` window read from the same trajectory and its own value lanes
+            (unbiased, correlated; ``1`` is the paper's). Not with the learned baseline.
+        device: where the env, the policy, the baseline and the action / horizon
+            streams live (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"auto"``). Parameters are
+            initialised on the CPU from ``seed`` and moved, so every device starts from
+            the same parameters; the rollouts then differ (a CUDA generator is another
+            stream).
         verbose: print the estimator choice.
+
+    Metrics: ``trainer.step()`` returns :data:`~netpg_torchrl.functional.metrics.TRAINER_METRICS`,
+    each ``[R]`` whatever ``samples_per_run`` (``env_steps`` sums a run's ``M`` samples).
 
     Returns:
         a :class:`NetPGTrainer`; ``trainer.collector.env`` is the batched env,
@@ -185,7 +278,21 @@ def make_dropin_netpg(
         raise ValueError(f"baseline_warmup={baseline_warmup!r} must be an int >= 0.")
     if baseline_warmup < 0:
         raise ValueError(f"baseline_warmup={baseline_warmup} must be >= 0.")
-    streams = seed_streams(seed, ("init", "actions", "horizons", "baseline"))
+    default_alpha0 = {"normalized": 0.2, "plain": 0.1}  # by step_rule, see the docstring
+    if step_rule not in default_alpha0:
+        raise ValueError(
+            f"step_rule={step_rule!r} must be one of {list(default_alpha0)}: 'normalized' (steps "
+            "relative to the gradient's running scale, the default) or 'plain' (the paper's "
+            "alpha0 / t^beta)."
+        )
+    if alpha0 is None:
+        alpha0 = default_alpha0[step_rule]
+    device = check_device(device)
+    streams = seed_streams(
+        seed,
+        ("init", "actions", "horizons", "baseline"),
+        device={"actions": device, "horizons": device},
+    )
     runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
     if estimator is not None and estimator not in DROPIN_ESTIMATORS:
         raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
@@ -194,13 +301,22 @@ def make_dropin_netpg(
         chosen, reason = choose_estimator(env)
         if chosen == "advantage":  # rebuild with the value-rollout lane
             env.close()
-            env = make_batched_env(env_fn, (*runs, lanes_for(chosen)), seed=seed, batched=batched)
+            lanes = lanes_for(chosen, t1_draws)
+            env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)
     else:
-        lanes = lanes_for(_collector_estimator(estimator))
+        lanes = lanes_for(_collector_estimator(estimator), t1_draws)
         env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)
         chosen, reason = choose_estimator(env, estimator)
+    if chosen == "learned_baseline" and t1_draws != 1:
+        raise ValueError(
+            f"t1_draws={t1_draws} is not supported with the learned baseline (it would need "
+            "b(s_T1) for every draw): use t1_draws=1, or estimator='q' / an env with "
+            "reset-to-state for the advantage and TD estimators."
+        )
     if verbose:
         print(f"[netpg] estimator={chosen!r}: {reason}.")
+    if device.type != "cpu":
+        env = env.to(device)
 
     group = find_agent_group(env, group)
     policy = make_coupled_policy(
@@ -210,6 +326,7 @@ def make_dropin_netpg(
         coupled=coupled,
         init_generator=streams["init"],
         generator=streams["actions"],
+        device=device,
         **(policy_kwargs or {}),
     )
     baseline = baseline_loss = None
@@ -224,6 +341,8 @@ def make_dropin_netpg(
             generator=streams["baseline"],
             **(baseline_kwargs or {}),
         )
+        if device.type != "cpu":
+            baseline = baseline.to(device)
         baseline_loss = LearnedBaselineLoss(baseline)
     collector = TwoHorizonCollector(
         env,
@@ -233,6 +352,8 @@ def make_dropin_netpg(
         generator=streams["horizons"],
         group=group,
         reward_key=_reward_key(env, group),
+        truncation=truncation,
+        t1_draws=t1_draws,
     )
     loss = NetPGLoss(
         policy,
@@ -253,12 +374,16 @@ def make_dropin_netpg(
         alpha0=alpha0,
         beta=beta,
         baseline_loss=baseline_loss,
+        step_rule=step_rule,
+        max_grad_norm=max_grad_norm,
+        growth_warning=growth_warning,
     )
     trainer.estimator = chosen
     trainer.estimator_reason = reason
     if baseline is not None:
         for _ in range(int(baseline_warmup)):
-            trainer.fit_baseline(collector.collect())  # fits b only; no policy update
+            # fits b only, no policy update; its env steps go into iteration 1's env_steps
+            trainer.fit_baseline(collector.collect())
     return trainer
 
 
