@@ -15,10 +15,13 @@ from netpg_torchrl.graphs import (
     complete_adjacency,
     complete_graph,
     count_components,
+    dense_weights,
     equal_neighbor_weights,
     graph_from_name,
     is_connected,
+    max_support,
     metropolis_hastings_weights,
+    neighbor_table,
     ring_adjacency,
     ring_graph,
     round_robin_split,
@@ -347,3 +350,48 @@ def test_named_graphs_need_two_agents(name: str) -> None:
 def test_named_builders_need_two_agents(maker) -> None:
     with pytest.raises(ValueError, match="n=1: a communication graph needs n >= 2 agents"):
         maker(1)
+
+
+# ---------------------------------------------------------------- neighbour tables
+
+
+@pytest.mark.parametrize("name", ["complete", "ring", "star", "tv_ring", "tv_star"])
+@pytest.mark.parametrize("rule", ["equal", "metropolis"])
+def test_neighbor_table_round_trips_and_lists_the_support(name: str, rule: str) -> None:
+    n = 9
+    adj = graph_from_name(name, n).adjacency(torch.arange(5))  # [5, N, N]
+    w = weights_from_name(rule)(adj, dtype=torch.float64)
+    table = neighbor_table(w)
+    assert table.index.shape == table.weight.shape == (5, n, table.degree)
+    assert table.degree == max_support(w) == int((adj.sum(-1) + 1).max())
+    assert torch.equal(dense_weights(table), w)
+    # Slow reference: row by row, members ascending then padding (self, weight 0).
+    for t in range(5):
+        for i in range(n):
+            members = [j for j in range(n) if j == i or bool(adj[t, i, j])]
+            pad = table.degree - len(members)
+            assert table.index[t, i].tolist() == members + [i] * pad
+            assert table.weight[t, i].tolist() == [float(w[t, i, j]) for j in members] + [0.0] * pad
+
+
+def test_neighbor_table_fixed_degree_and_errors() -> None:
+    w = equal_neighbor_weights(ring_adjacency(6))
+    wide = neighbor_table(w, degree=5)
+    assert wide.degree == 5 and torch.equal(dense_weights(wide), w)
+    assert (wide.index[:, 3:] == torch.arange(6)[:, None]).all()
+    with pytest.raises(ValueError, match=r"degree=2 must be an int in \[3, 6\]"):
+        neighbor_table(w, degree=2)
+    with pytest.raises(TypeError, match="floating-point"):
+        neighbor_table(ring_adjacency(6))
+    with pytest.raises(ValueError, match=r"\[\.\.\., N, N\]"):
+        neighbor_table(torch.ones(3, 4))
+
+
+def test_neighbor_table_of_an_empty_graph_is_the_identity() -> None:
+    """No edge at step t (tv_star with N=5 has one such step): D = 1, each holder alone."""
+    adj = time_varying_star(5, 5).adjacency(torch.arange(5))
+    empty = int((adj.sum((-1, -2)) == 0).nonzero()[0, 0])
+    table = neighbor_table(equal_neighbor_weights(adj[empty]))
+    assert table.degree == 1
+    assert torch.equal(table.index[:, 0], torch.arange(5))
+    assert torch.equal(table.weight[:, 0], torch.ones(5))

@@ -1,7 +1,14 @@
-"""Communication graphs (Assumption ``as_connect``) and consensus weights (``as_com_weights``)."""
+"""Communication graphs (Assumption ``as_connect``), consensus weights (``as_com_weights``)
+and their neighbour lists."""
 
 from __future__ import annotations
 
+from netpg_torchrl.graphs.neighbors import (
+    NeighborTable,
+    dense_weights,
+    max_support,
+    neighbor_table,
+)
 from netpg_torchrl.graphs.topologies import (
     GRAPH_NAMES,
     CommunicationGraph,
@@ -34,6 +41,7 @@ __all__ = [
     "WEIGHT_NAMES",
     "CommunicationGraph",
     "ErdosRenyiGraph",
+    "NeighborTable",
     "SequenceGraph",
     "StaticGraph",
     "WeightRule",
@@ -42,10 +50,13 @@ __all__ = [
     "complete_adjacency",
     "complete_graph",
     "count_components",
+    "dense_weights",
     "equal_neighbor_weights",
     "graph_from_name",
     "is_connected",
+    "max_support",
     "metropolis_hastings_weights",
+    "neighbor_table",
     "ring_adjacency",
     "ring_graph",
     "round_robin_split",

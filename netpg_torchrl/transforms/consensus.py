@@ -11,27 +11,55 @@ One consensus step is, for every leaf and every parameter entry ``m``,
     hat theta^i_{j,t+1}(m) = sum_{l in N_i ∪ {i}} w^i_{jl,t} hat theta^l_{j,t}(m),   i != j,
     hat theta^j_{j,t+1}    = hat theta^j_{j,t}                                       (Assumption 2(ii)),
 
-computed as one batched matmul over the holder dim: no loop over replications,
-holders or owners. :func:`consensus_mix` is the pure tensor function,
-:func:`consensus_td` maps it over a TensorDict, and :class:`ConsensusTransform`
-wraps it with a communication graph, a weight rule and a step counter.
-:func:`consensus_row_mix` is the same equation for one holder that has only its own
-row and its in-neighbours' rows (the decentralised runtime).
+evaluated in one of two forms, vectorised over replications, holders and owners:
+
+* dense, :func:`consensus_mix`: one batched matmul ``W @ copies`` over the holder
+  dim, ``O(N^2 P_total)`` per replication (``P_total = N P``, the ``N`` copies a
+  holder keeps);
+* sparse, :func:`consensus_mix_sparse`: a gather + weighted sum over the padded
+  neighbour lists of :func:`~netpg_torchrl.graphs.neighbor_table` (``D`` slots per
+  holder, max degree + 1), ``O(N D P_total)``.
+
+Both compute the same sum; they agree to rounding (the dense product may reorder
+the sum or fuse multiply-adds) and are bit-identical on the owners' pinned
+entries and on holders with no neighbour at step ``t`` (row ``e_i``). The sparse
+form sums over ascending ``l`` with a separate multiply and add, exactly as
+:func:`consensus_row_mix`, the same equation for one holder that has only its own
+row and its in-neighbours' rows (the decentralised runtime): the two are
+bit-identical. :func:`consensus_td` maps either form over a TensorDict, and
+:class:`ConsensusTransform` wraps it with a communication graph, a weight rule, a
+step counter and the choice between the forms (:func:`prefer_sparse`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
+from netpg_torchrl.graphs.neighbors import NeighborTable, neighbor_table
 from netpg_torchrl.graphs.topologies import CommunicationGraph, complete_adjacency, star_adjacency
 from netpg_torchrl.graphs.weights import WeightRule, check_weights, weights_from_name
 
-__all__ = ["ConsensusTransform", "consensus_mix", "consensus_row_mix", "consensus_td"]
+__all__ = [
+    "MIXING_MODES",
+    "ConsensusTransform",
+    "consensus_mix",
+    "consensus_mix_sparse",
+    "consensus_row_mix",
+    "consensus_td",
+    "prefer_sparse",
+]
+
+Mixing = Literal["auto", "dense", "sparse"]
+MIXING_MODES = ("auto", "dense", "sparse")
+
+#: ``"auto"`` mixes over neighbour lists iff ``N >= SPARSE_MIN_RATIO * D`` (:func:`prefer_sparse`).
+SPARSE_MIN_RATIO = 128
 
 
 def consensus_mix(
@@ -116,6 +144,166 @@ def consensus_mix(
     return torch.where(eye, flat, mixed).reshape(copies.shape)
 
 
+def prefer_sparse(n_agents: int, degree: int) -> bool:
+    """The ``"auto"`` rule: mix over neighbour lists iff ``N >= 128 D`` (``SPARSE_MIN_RATIO``).
+
+    ``D`` is the number of slots per holder (max ``|N_i ∪ {i}|``, so a ring has
+    ``D = 3``). The sparse form does ``3D - 1`` elementwise passes (gather, multiply,
+    add) over cache-sized blocks of the copies, the dense one an ``[N, N]`` matmul,
+    ``2N`` flops per entry at BLAS speed; per entry the sparse form wins once ``N/D``
+    exceeds the ratio of the two speeds. In ``benchmarks/consensus_scaling.py`` (one
+    CPU thread of a shared 2-core machine, ``D = 3, 5, 9``, ``N <= 400``) the sparse
+    form won in every run only at ``N/D >= 133`` (ring, ``N = 400``); between
+    ``N/D = 33`` and ``80`` the winner changed from run to run (README, "Large N").
+    So every built-in graph at ``N <= 100`` stays dense. The rule only picks the
+    faster form: both give the same result to rounding.
+    """
+    return n_agents >= SPARSE_MIN_RATIO * degree
+
+
+def consensus_mix_sparse(
+    copies: torch.Tensor, neighbors: NeighborTable, *, param_ndim: int | None = None
+) -> torch.Tensor:
+    """One consensus step, eq. ``eq_local_update``, summed over neighbour lists.
+
+    ``new[..., i, j, *P] = sum_d weight[..., i, d] copies[..., index[..., i, d], j, *P]``
+    for ``i != j`` and ``new[..., j, j] = copies[..., j, j]`` (owner pinned), which is
+    :func:`consensus_mix` with ``W = dense_weights(neighbors)``, in ``O(N D P_total)``
+    instead of ``O(N^2 P_total)``.
+
+    The slots are summed in order ``d = 0..D-1`` (ascending neighbour, padding last),
+    a multiply then an add per slot -- the order and operations of
+    :func:`consensus_row_mix`, so the two agree bit for bit. Against the dense matmul
+    the result agrees to rounding only, except where both sums have one term (pinned
+    owners, holders without neighbours): there it is bit-identical.
+
+    Non-finite copies: a padded slot reads the holder's own copy with weight ``0``,
+    so a NaN/inf reaches holder ``i``'s sum only from ``N_i ∪ {i}``; the dense
+    matmul spreads it from every holder (``0 * NaN = NaN``).
+
+    Args:
+        copies: ``[*R, N_holder, N_owner, *P]`` floating point.
+        neighbors: a :class:`~netpg_torchrl.graphs.NeighborTable` with ``index`` and
+            ``weight`` ``[*Rw, N, D]``; ``Rw`` broadcasts to ``R`` as the weights of
+            :func:`consensus_mix` do (``[N, D]`` serves every replication).
+        param_ndim: ``len(P)``; when ``None``, inferred from the table, which must then
+            carry one dim per replication dim (size 1 to broadcast).
+
+    Returns:
+        A new tensor shaped like ``copies`` (differentiable in ``copies`` and
+        ``neighbors.weight``).
+    """
+    if not isinstance(copies, torch.Tensor) or not copies.is_floating_point():
+        raise TypeError(
+            "copies must be a floating-point tensor [*R, N_holder, N_owner, *P], got "
+            f"{getattr(copies, 'dtype', type(copies).__name__)}."
+        )
+    if not isinstance(neighbors, NeighborTable):
+        raise TypeError(
+            "neighbors must be a NeighborTable (netpg_torchrl.graphs.neighbor_table(W)), got "
+            f"{type(neighbors).__name__}."
+        )
+    index, weight = neighbors
+    if index.ndim < 2 or index.shape != weight.shape or index.dtype != torch.int64:
+        raise ValueError(
+            f"neighbors.index (int64) and neighbors.weight must share a shape [*R, N, D], got "
+            f"{tuple(index.shape)} ({index.dtype}) and {tuple(weight.shape)}."
+        )
+    n_batch = index.ndim if param_ndim is None else copies.ndim - param_ndim
+    if not 2 <= n_batch <= copies.ndim:
+        raise ValueError(
+            f"cannot place the [N_holder, N_owner] dims of copies {tuple(copies.shape)} "
+            f"(param_ndim={param_ndim}, neighbors {tuple(index.shape)}); pass "
+            "param_ndim=len(P) for copies [*R, N, N, *P]."
+        )
+    n = copies.shape[n_batch - 1]
+    if copies.shape[n_batch - 2] != n:
+        raise ValueError(
+            f"copies dims {n_batch - 2} and {n_batch - 1} must be [N_holder, N_owner] with "
+            f"N_holder == N_owner, got shape {tuple(copies.shape)}; check param_ndim."
+        )
+    if index.shape[-2] != n:
+        raise ValueError(
+            f"neighbors shape {tuple(index.shape)} must be [*R, {n}, D] for N={n} agents."
+        )
+    reps = copies.shape[: n_batch - 2]
+    t_reps = index.shape[:-2]
+    try:
+        ok = torch.broadcast_shapes(t_reps, reps) == reps
+    except RuntimeError:
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"neighbors replication dims {tuple(t_reps)} do not broadcast to the copies' "
+            f"{tuple(reps)} (copies {tuple(copies.shape)}, neighbors {tuple(index.shape)})."
+        )
+    index = index.to(copies.device)
+    weight = weight.to(device=copies.device, dtype=copies.dtype)
+    d_slots = index.shape[-1]
+    # Contiguous rows: a permuted input (the fused engine passes [N, N, K, 2, F] permuted)
+    # would otherwise make every gather and add strided.
+    flat = copies.reshape(-1, n, n * copies[(0,) * n_batch].numel()).contiguous()
+    n_rep, cols = flat.shape[0], flat.shape[-1]
+    # Holder indices -> row numbers of flat viewed as [R_flat * N_h, N_o * M]: one row
+    # gather (index_select) per slot serves every replication and holder.
+    index = index.expand(*reps, n, d_slots).reshape(n_rep * n, d_slots)
+    weight = weight.expand(*reps, n, d_slots).reshape(n_rep * n, d_slots)
+    offset = torch.arange(n_rep, device=index.device).repeat_interleave(n).unsqueeze(-1) * n
+    # Slot-major [D, B]: each slot's row numbers are one contiguous index vector.
+    index = (index + offset).T.contiguous()
+    weight = weight.T.contiguous()
+    if torch.is_grad_enabled() and (copies.requires_grad or weight.requires_grad):
+        acc = _slot_sum(flat.reshape(-1, cols), index, weight, inplace=False).view(flat.shape)
+        eye = torch.eye(n, dtype=torch.bool, device=copies.device).unsqueeze(-1)
+        owners = torch.where(eye, flat.unflatten(-1, (n, -1)), acc.unflatten(-1, (n, -1)))
+        return owners.reshape(copies.shape)
+    # No autograd: sum block by block, each block small enough to stay in cache
+    # (3D - 1 passes over a cached block instead of over the whole tensor).
+    out = torch.empty_like(flat)
+    cb = max(1, min(cols, _BLOCK_ELEMS // n))
+    rb = max(1, _BLOCK_ELEMS // (n * cb))
+    for r0 in range(0, n_rep, rb):  # blocks of replications (cache-sized), not agents
+        r1 = min(r0 + rb, n_rep)
+        r_idx = index[:, r0 * n : r1 * n] - r0 * n
+        r_w = weight[:, r0 * n : r1 * n]
+        for c0 in range(0, cols, cb):
+            block = flat[r0:r1, :, c0 : c0 + cb]
+            summed = _slot_sum(block.reshape(-1, block.shape[-1]), r_idx, r_w, inplace=True)
+            out[r0:r1, :, c0 : c0 + cb] = summed.view(block.shape)
+    out = out.view(copies.shape)
+    out.diagonal(dim1=n_batch - 2, dim2=n_batch - 1).copy_(
+        copies.diagonal(dim1=n_batch - 2, dim2=n_batch - 1)
+    )  # owners pinned, Assumption 2(ii)
+    return out
+
+
+#: Elements per block of the no-grad sparse sum (128 KiB of float32: an L2-sized block).
+_BLOCK_ELEMS = 1 << 15
+
+
+def _slot_sum(
+    rows: torch.Tensor, index: torch.Tensor, weight: torch.Tensor, *, inplace: bool
+) -> torch.Tensor:
+    """``out[b] = sum_d weight[d, b] rows[index[d, b]]`` over ``d = 0..D-1`` in order.
+
+    ``rows`` ``[B, C]``; ``index`` (row numbers into ``rows``) and ``weight`` ``[D, B']``;
+    returns ``[B', C]``. One multiply then one add per slot (never a fused
+    multiply-add), the arithmetic of :func:`consensus_row_mix`.
+    """
+    acc = None
+    for d in range(index.shape[0]):  # D slots (max degree + 1), not agents
+        x = rows.index_select(0, index[d])
+        w_d = weight[d, :, None]
+        term = x.mul_(w_d) if inplace else x * w_d
+        if acc is None:
+            acc = term
+        elif inplace:
+            acc.add_(term)
+        else:
+            acc = acc + term
+    return acc
+
+
 def consensus_row_mix(
     rows: Mapping[int, torch.Tensor], weights: torch.Tensor, holder: int, *, owner_dim: int = 1
 ) -> torch.Tensor:
@@ -140,14 +328,25 @@ def consensus_row_mix(
 
 
 def consensus_td(
-    copies: TensorDictBase, weights: torch.Tensor, *, owner_specific: bool = False
+    copies: TensorDictBase,
+    weights: torch.Tensor | NeighborTable,
+    *,
+    owner_specific: bool = False,
 ) -> TensorDictBase:
-    """Apply :func:`consensus_mix` to every leaf of ``copies`` (batch dims ``[*R, N, N]``).
+    """Apply eq. ``eq_local_update`` to every leaf of ``copies`` (batch dims ``[*R, N, N]``).
 
-    ``weights`` broadcast right-aligned against ``[*R]`` (``[N, N]``, ``[*R, N, N]``
-    or, with ``owner_specific=True``, ``[..., N_owner, N, N]``). Returns a new
+    ``weights`` broadcast right-aligned against ``[*R]``: a dense tensor (``[N, N]``,
+    ``[*R, N, N]`` or, with ``owner_specific=True``, ``[..., N_owner, N, N]``) mixes
+    with :func:`consensus_mix`; a :class:`~netpg_torchrl.graphs.NeighborTable`
+    (``[N, D]`` or ``[*R, N, D]``) with :func:`consensus_mix_sparse`. Returns a new
     TensorDict of plain tensors; ``copies`` is untouched.
     """
+    sparse = isinstance(weights, NeighborTable)
+    if sparse and owner_specific:
+        raise ValueError(
+            "owner_specific=True takes dense per-owner weights [..., N_owner, N, N]; "
+            "neighbour tables hold one W shared by the owners."
+        )
     if not isinstance(copies, TensorDictBase):
         raise TypeError(f"copies must be a TensorDict, got {type(copies).__name__}.")
     bs = copies.batch_size
@@ -161,6 +360,8 @@ def consensus_td(
     def _mix(key: NestedKey, x: torch.Tensor) -> torch.Tensor:
         if not x.is_floating_point():
             raise TypeError(f"parameter copy {key!r} must be floating point, got {x.dtype}.")
+        if sparse:
+            return consensus_mix_sparse(x, weights, param_ndim=x.ndim - n_batch)
         return consensus_mix(x, weights, param_ndim=x.ndim - n_batch, owner_specific=owner_specific)
 
     return copies.named_apply(_mix, nested_keys=True)
@@ -188,6 +389,18 @@ class ConsensusTransform(Transform):
             owner when a copy to be mixed holds NaN/inf, instead of spreading it to
             every neighbour's beliefs (one ``isfinite().all()`` reduction per call).
             :meth:`mix` and :meth:`mix_` take a per-call override.
+        mixing: ``"dense"`` (:func:`consensus_mix`, an ``[N, N]`` matmul), ``"sparse"``
+            (:func:`consensus_mix_sparse` over neighbour lists) or ``"auto"``: sparse
+            iff :func:`prefer_sparse` holds for the step's ``D`` (max degree + 1),
+            i.e. ``N >= 128 D``.
+            Both forms give the same result to rounding (module docstring). The
+            attribute may be changed after construction.
+
+    Neighbour tables are built once per distinct graph and kept: for graphs with a
+    ``period`` one per step index ``t % period`` (``t`` for non-cyclic sequences),
+    dtype and device; the graph must not be edited afterwards (or call
+    :meth:`clear_cache`). Random graphs (``period=None``) draw a new graph, hence a
+    new table, per call.
 
     The buffer ``step_count`` is the next step index: a scalar, or ``[*R]`` after
     ``reset_step(tensor)`` for replications at different steps.
@@ -201,7 +414,10 @@ class ConsensusTransform(Transform):
         in_keys: Sequence[NestedKey] | None = None,
         inplace: bool = False,
         check_finite: bool = True,
+        mixing: Mixing = "auto",
     ) -> None:
+        if mixing not in MIXING_MODES:
+            raise ValueError(f"mixing={mixing!r} must be one of {list(MIXING_MODES)}.")
         if not isinstance(graph, CommunicationGraph):
             raise TypeError(
                 f"graph must be a CommunicationGraph (e.g. graph_from_name('tv_star', n)), "
@@ -225,6 +441,10 @@ class ConsensusTransform(Transform):
         self._rule_takes_dtype = isinstance(weights, str)
         self.inplace = inplace
         self.check_finite = bool(check_finite)
+        self.mixing = mixing
+        # (step key, dtype, device) -> NeighborTable; a plain dict, not state: it is a
+        # function of the graph and the rule and rebuilt on demand.
+        self._tables: dict[tuple, NeighborTable] = {}
         self.register_buffer("step_count", torch.zeros((), dtype=torch.int64))
         n = graph.n_agents
         probe = torch.stack([complete_adjacency(n), star_adjacency(n)])
@@ -249,12 +469,103 @@ class ConsensusTransform(Transform):
             return self.weight_rule(adj, dtype=dtype)
         return self.weight_rule(adj)
 
-    def _weights_for(self, copies: TensorDictBase, step: int | torch.Tensor | None) -> torch.Tensor:
+    @staticmethod
+    def _dtype_of(copies: TensorDictBase) -> torch.dtype | None:
         dtype = None
         for leaf in copies.values(include_nested=True, leaves_only=True):
             if leaf.is_floating_point():
                 dtype = leaf.dtype if dtype is None else torch.promote_types(dtype, leaf.dtype)
-        return self.weights(step, dtype=dtype)
+        return dtype
+
+    def _weights_for(self, copies: TensorDictBase, step: int | torch.Tensor | None) -> torch.Tensor:
+        return self.weights(step, dtype=self._dtype_of(copies))
+
+    def clear_cache(self) -> None:
+        """Drop the cached neighbour tables (after editing the graph in place)."""
+        self._tables.clear()
+
+    def _table_at(self, t: int, dtype: torch.dtype | None, device) -> NeighborTable:
+        """The cached table of one step of a periodic graph (built on first use)."""
+        key_t = t % self.graph.period if self.graph.cyclic else t
+        key = (key_t, dtype, device)
+        table = self._tables.get(key)
+        if table is None:
+            # self.weights validates t (a non-cyclic sequence raises past its end).
+            table = neighbor_table(self.weights(t, dtype=dtype)).to(device=device)
+            self._tables[key] = table
+        return table
+
+    def neighbors(
+        self,
+        step: int | torch.Tensor | None = None,
+        *,
+        dtype: torch.dtype | None = None,
+        device=None,
+    ) -> NeighborTable:
+        """Neighbour table at ``step``: ``[N, D]`` for an int step, else ``[*S, N, D]``.
+
+        ``step`` defaults to ``step_count``. A tensor of steps that all hold the same
+        graph gives the shared ``[N, D]`` table; otherwise the distinct steps' tables
+        are padded to one ``D`` and gathered per lane.
+        """
+        step = self.step_count if step is None else step
+        if self.graph.period is None:  # a fresh random graph per call: nothing to cache
+            return neighbor_table(self.weights(step, dtype=dtype)).to(device=device)
+        if not isinstance(step, torch.Tensor):
+            return self._table_at(step, dtype, device)
+        if step.dtype.is_floating_point or step.dtype == torch.bool:
+            raise TypeError(f"step must be an int or an int64 tensor, got dtype {step.dtype}.")
+        flat = step.reshape(-1)
+        key = flat % self.graph.period if self.graph.cyclic else flat
+        uniq, inverse = torch.unique(key, return_inverse=True)
+        if uniq.numel() == 1:
+            return self._table_at(int(flat[0]), dtype, device)
+        # One table per distinct step (at most `period` of them), padded to a common D.
+        first = {int(k): int(t) for k, t in zip(key.tolist(), flat.tolist(), strict=True)}
+        tables = [self._table_at(first[int(k)], dtype, device) for k in uniq.tolist()]
+        d = max(tab.degree for tab in tables)
+        n = self.graph.n_agents
+        self_index = torch.arange(n, device=tables[0].index.device).view(n, 1)
+        index = torch.stack(
+            [torch.cat([tab.index, self_index.expand(n, d - tab.degree)], -1) for tab in tables]
+        )
+        weight = torch.stack(
+            [torch.nn.functional.pad(tab.weight, (0, d - tab.degree)) for tab in tables]
+        )
+        inverse = inverse.to(index.device).view(step.shape)
+        return NeighborTable(index[inverse], weight[inverse])
+
+    def mixing_for(
+        self, step: int | torch.Tensor | None = None, *, dtype: torch.dtype | None = None
+    ) -> Literal["dense", "sparse"]:
+        """Which form :meth:`mix` uses at ``step`` under the current ``mixing`` setting.
+
+        On a random graph (``period=None``) ``"auto"`` decides per draw, so this draws
+        one graph (advancing its generator) to answer.
+        """
+        if self.mixing != "auto":
+            return self.mixing
+        table = self.neighbors(step, dtype=dtype)
+        return "sparse" if prefer_sparse(self.graph.n_agents, table.degree) else "dense"
+
+    def _mixer(
+        self, copies: TensorDictBase, step: int | torch.Tensor | None
+    ) -> torch.Tensor | NeighborTable:
+        """Dense weights or a neighbour table for this call, per ``mixing``."""
+        if self.mixing == "dense":
+            return self._weights_for(copies, step)
+        dtype, device = self._dtype_of(copies), copies.device
+        if self.graph.period is None:
+            # Random graph: draw W once, and mix with it in either form.
+            w = self.weights(step, dtype=dtype)
+            table = neighbor_table(w).to(device=device)
+            if self.mixing == "sparse" or prefer_sparse(self.graph.n_agents, table.degree):
+                return table
+            return w
+        table = self.neighbors(step, dtype=dtype, device=device)
+        if self.mixing == "sparse" or prefer_sparse(self.graph.n_agents, table.degree):
+            return table
+        return self._weights_for(copies, step)
 
     def _check_copies(self, tensordict: TensorDictBase) -> None:
         if not isinstance(tensordict, TensorDictBase):
@@ -317,7 +628,7 @@ class ConsensusTransform(Transform):
         self._check_copies(tensordict)
         selected = self._selected(tensordict)
         self._check_finite(selected, check_finite)
-        mixed = consensus_td(selected, self._weights_for(selected, step))
+        mixed = consensus_td(selected, self._mixer(selected, step))
         if not self.in_keys:
             return mixed
         out = tensordict.exclude(*self.in_keys)
@@ -339,7 +650,7 @@ class ConsensusTransform(Transform):
         with torch.no_grad():
             selected = self._selected(tensordict)
             self._check_finite(selected, check_finite)
-            mixed = consensus_td(selected, self._weights_for(selected, step))
+            mixed = consensus_td(selected, self._mixer(selected, step))
             tensordict.update_(mixed)
         return tensordict
 
@@ -371,6 +682,7 @@ class ConsensusTransform(Transform):
         keys = list(self.in_keys) if self.in_keys else "all"
         return (
             f"{type(self).__name__}(graph={self.graph.name!r}, n_agents={self.graph.n_agents}, "
-            f"weights={self.weight_name!r}, in_keys={keys}, inplace={self.inplace}, "
+            f"weights={self.weight_name!r}, mixing={self.mixing!r}, in_keys={keys}, "
+            f"inplace={self.inplace}, "
             f"step={self.step_count.tolist()})"
         )
