@@ -64,7 +64,13 @@ Outputs in ``--out``: ``newsvendor.png``, ``balance.png`` (team value vs env ste
 wall-clock and vs CPU time), ``results.json``, ``results.md``. ``--replot`` redraws the
 figures and ``results.md`` from ``results.json`` alone (nothing is run).
 
-Code: this script is the CLI, the quick preset, the pilot and the process pool. The
+Jobs: with ``--workers`` > 1 the trials run on :mod:`netpg_torchrl.sweeps.runners` (the
+sweeps' bookkeeping): on Ray when it is installed (``pip install 'netpg-torchrl[sweep]'``; a
+local Ray of ``--workers`` CPUs, or ``--address`` for a running cluster), else, or with
+``--local``, on a local process pool; one trial per process either way, each on one
+torch thread. ``--workers 1`` (``--quick``) runs them in this process.
+
+Code: this script is the CLI, the quick preset and the pilot. The
 runners live in :mod:`netpg_torchrl.runs.comparison`: ``settings`` (the budgets),
 ``drivers`` (one ``Driver`` per algorithm family), ``progress`` (the one
 evaluate-on-progress loop), ``trials`` (a trial is the plain, picklable
@@ -76,7 +82,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import platform
 import sys
@@ -111,6 +116,7 @@ from netpg_torchrl.runs.comparison import (  # noqa: E402
 )
 from netpg_torchrl.runs.comparison.plotting import plot_env  # noqa: E402
 from netpg_torchrl.runs.stats import seed_ci  # noqa: E402
+from netpg_torchrl.sweeps.runners import LocalRunner, make_runner, run_calls  # noqa: E402
 
 # The script's names before the runners moved into netpg_torchrl.runs.comparison.
 Settings = ComparisonSettings
@@ -170,14 +176,16 @@ def settings_from_args(args: argparse.Namespace) -> ComparisonSettings:
 # --------------------------------------------------------------------------- pool
 
 
-def run_all(s: ComparisonSettings, trials: list[tuple[str, str, int]], workers: int) -> list[dict]:
-    """Every trial's record, in ``trials`` order (``workers`` processes at a time)."""
+def run_all(
+    s: ComparisonSettings, trials: list[tuple[str, str, int]], workers: int, runner=None
+) -> list[dict]:
+    """Every trial's record, in ``trials`` order: in this process for ``workers <= 1``,
+    else on ``runner`` (:mod:`netpg_torchrl.sweeps.runners`: Ray or the local pool;
+    default the local pool of ``workers`` processes, one trial per process)."""
     args = [(s, *trial) for trial in trials]
     if workers <= 1:
         return [run_trial_record(*a) for a in args]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
-        return pool.starmap(run_trial_record, args, chunksize=1)
+    return run_calls(run_trial_record, args, runner or LocalRunner(min(workers, len(args))))
 
 
 # --------------------------------------------------------------------------- pilot
@@ -279,6 +287,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--vmas-env-steps", type=int, default=None)
     p.add_argument("--vmas-cpu", type=float, default=None, help="training CPU-time cap per run [s]")
     p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument(
+        "--local",
+        action="store_true",
+        help="run the jobs on a local process pool instead of Ray (the default when ray, the "
+        "'sweep' extra, is installed)",
+    )
+    p.add_argument("--address", default=None, help="a running Ray cluster (host:port or auto)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
 
@@ -302,7 +317,8 @@ def main(argv: list[str] | None = None) -> dict:
     load0 = _loadavg()
     trials = plan_trials(s)
     print(f"{len(trials)} jobs on {s.workers} worker(s)", flush=True)
-    results = run_all(s, trials, s.workers)
+    runner = make_runner(local=args.local, address=args.address, workers=s.workers)
+    results = run_all(s, trials, s.workers, runner)
     envs = aggregate(results, s)
     meta = {
         "command": command.strip(),

@@ -20,6 +20,13 @@ T_f=2000, theta ~ N(0, 0.3^2), alpha_t = alpha_0 / sqrt(t).
   selected alpha_0's runs enter the figures, the others' finals are listed in
   summary.json under ``fig3_unselected_alpha0``.
 
+Jobs: the configurations are packed onto ``--processes`` jobs (:func:`schedule`), run by
+:mod:`netpg_torchrl.sweeps.runners` (the bookkeeping the sweeps use): on Ray when it is
+installed (``pip install 'netpg-torchrl[sweep]'``; a local Ray of ``--processes`` CPUs, or
+``--address`` for a running cluster), on a local process pool with ``--local`` (or
+without Ray), in this process when there is one job (``--quick``). Every job seeds its
+own engine (``--seed * 100 + job``), so the outputs are the same on every route.
+
 Speed: all configurations share one fused engine per process
 (:class:`~netpg_torchrl.fused.engine.FusedNewsvendorNetPG`: a pool of rollout
 slots fed from a queue, any mix of estimators), compiled with ``torch.compile``
@@ -59,7 +66,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -75,6 +81,7 @@ from netpg_torchrl.fused.engine import FusedNewsvendorNetPG, FusedRunSpec  # noq
 from netpg_torchrl.graphs import graph_from_name  # noqa: E402
 from netpg_torchrl.runs.plotting import plot_band  # noqa: E402
 from netpg_torchrl.runs.stats import EMA_RATE, ci_band, ema  # noqa: E402
+from netpg_torchrl.sweeps.runners import LocalRunner, make_runner, run_calls  # noqa: E402
 
 ESTIMATORS = ("q", "advantage", "td")
 ALPHAS = (10.0, 1.0, 0.1)
@@ -177,12 +184,14 @@ def schedule(configs: list[dict], processes: int) -> list[list[dict]]:
     return [b for b in bins if b]
 
 
-def run_jobs(jobs: list[dict]) -> list[dict]:
+def run_jobs(jobs: list[dict], runner=None) -> list[dict]:
+    """:func:`run_group` of every job, in order: one job in this process, several on
+    ``runner`` (:mod:`netpg_torchrl.sweeps.runners`: Ray, or the local pool; default the
+    local pool of ``len(jobs)`` processes). Each job seeds its own engine, so the numbers
+    do not depend on where it runs."""
     if len(jobs) == 1:
         return [run_group(jobs[0])]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(len(jobs)) as pool:
-        return pool.map(run_group, jobs)
+    return run_calls(run_group, [(j,) for j in jobs], runner or LocalRunner(len(jobs)))
 
 
 def fig3_configs(alphas) -> list[dict]:
@@ -719,6 +728,17 @@ def main(argv=None) -> dict:
         "the literal eq. eq_def_sg is used, so that alpha_0 in {10, 1, 0.1} means what it meant "
         "in the paper (the two differ by a constant factor only)",
     )
+    p.add_argument(
+        "--local",
+        action="store_true",
+        help="run the --processes jobs on a local process pool instead of Ray (the default "
+        "when ray, the 'sweep' extra, is installed)",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="a running Ray cluster (host:port or auto) to run the jobs on",
+    )
     args = p.parse_args(argv)
     if args.quick:
         args.replications, args.iterations, args.processes = 3, 20, 1
@@ -744,7 +764,8 @@ def main(argv=None) -> dict:
         {"configs": cfgs, "seed": args.seed * 100 + i, "compile": not args.no_compile, **common}
         for i, cfgs in enumerate(schedule(configs, args.processes))
     ]
-    runs = run_jobs(jobs)
+    runner = make_runner(local=args.local, address=args.address, workers=args.processes)
+    runs = run_jobs(jobs, runner)
     alpha_of = {c["name"]: c["alpha0"] for c in configs}
     results, timings = {}, []
     for res in runs:

@@ -10,7 +10,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 VENV=${VENV:-.venv}
-EXTRAS=${EXTRAS:-dev,envs}
+# sweep: ray, so that CI runs the Ray tests (tests/test_sweeps.py skips them without it).
+EXTRAS=${EXTRAS:-dev,envs,sweep}
 if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi

@@ -354,3 +354,22 @@ def test_aggregate_groups_trials_and_reports_errors_and_missing_algorithms():
     assert env["errors"] == [{"job": "newsvendor/mappo/seed0", "error": "boom", "traceback": "tb"}]
     assert "mappo missing on newsvendor: boom" in env["todo"]
     assert "netpg missing on newsvendor" in env["todo"]
+
+
+def test_jobs_run_on_the_sweeps_runners_in_order_with_errors_recorded(cb, capsys):
+    """run_all is netpg_torchrl.sweeps' job loop: records in trial order, a failing trial
+    recorded (the others go on); --local and --address exist."""
+    from netpg_torchrl import sweeps
+
+    assert cb.run_calls is sweeps.run_calls and not hasattr(cb, "mp")
+    s = tiny_settings()
+    trials = [("refs", "newsvendor", 0), ("bogus", "newsvendor", 0)]
+    out = cb.run_all(s, trials, 2, sweeps.InlineRunner())
+    assert [r["job"] for r in out] == ["newsvendor/refs", "newsvendor/bogus"]
+    assert "refs" in out[0] and "error" not in out[0]
+    assert "algorithm='bogus'" in out[1]["error"]
+    assert out[0]["refs"] == run_trial(s, "refs", "newsvendor", 0)["refs"]
+    with pytest.raises(SystemExit):
+        cb.main(["--help"])
+    text = capsys.readouterr().out
+    assert "--local" in text and "--address" in text

@@ -153,3 +153,31 @@ def test_committed_figures_label_every_panel_and_keep_log_bands_on_the_axis():
     zoom = figs["figure3.png"].axes[1]
     x = zoom.get_lines()[0].get_xdata()
     assert (x[0], x[-1]) == (1001, 2000)
+
+
+def test_jobs_run_on_the_sweeps_runners_and_give_the_same_numbers(capsys):
+    """The job loop is netpg_torchrl.sweeps' (no pool of its own); a job's numbers do not
+    depend on the runner (each job seeds its own engine); --local and --address exist."""
+    import torch
+
+    from netpg_torchrl import sweeps
+
+    assert reproduce_paper.run_calls is sweeps.run_calls
+    assert not hasattr(reproduce_paper, "mp")  # the script's own process pool is gone
+    cfgs = reproduce_paper.fig1_configs()["advantage"][:2]
+    common = {"R": 2, "T": 3, "n_agents": 5, "unbiased_scale": False, "compile": False}
+    jobs = [{"configs": [c], "seed": i, **common} for i, c in enumerate(cfgs)]
+    via_runner = reproduce_paper.run_jobs(jobs, sweeps.InlineRunner())
+    direct = [reproduce_paper.run_group(j) for j in jobs]
+    for a, b in zip(via_runner, direct):
+        for name, metrics in b["results"].items():
+            for k, v in metrics.items():
+                assert torch.equal(a["results"][name][k], v), (name, k)
+    # negative control: another seed gives other numbers
+    other = reproduce_paper.run_group({**jobs[0], "seed": 7})
+    name = cfgs[0]["name"]
+    assert not torch.equal(other["results"][name]["reward"], direct[0]["results"][name]["reward"])
+    with pytest.raises(SystemExit):
+        reproduce_paper.main(["--help"])
+    text = capsys.readouterr().out
+    assert "--local" in text and "--address" in text
