@@ -1,9 +1,10 @@
-"""Environments: the paper's newsvendor game (TorchRL and PettingZoo) and a solvable finite game."""
+"""Environments: the paper's newsvendor game (TorchRL and PettingZoo) and solvable finite games."""
 
 from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame, exact_value, joint_actions
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
 from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, newsvendor_reward, newsvendor_step
 from netpg_torchrl.envs.pettingzoo_newsvendor import NewsvendorParallelEnv
+from netpg_torchrl.envs.random_mpg import MPGTables, RandomMarkovPotentialGame, random_mpg_tables
 
 __all__ = [
     "NewsvendorParams",
@@ -14,4 +15,7 @@ __all__ = [
     "FiniteMarkovPotentialGame",
     "exact_value",
     "joint_actions",
+    "RandomMarkovPotentialGame",
+    "MPGTables",
+    "random_mpg_tables",
 ]

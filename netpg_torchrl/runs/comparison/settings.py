@@ -63,10 +63,16 @@ class ComparisonSettings:
     """VMAS ``balance`` episode length (the BenchMARL setting)."""
     balance_agents: int = 4
     """VMAS ``balance`` team size."""
+    # The committed comparison (benchmarks/results/baselines/) was run before the drop-in
+    # builder's defaults became normalised steps and truncation="auto": these pin the
+    # settings it was run with, so the committed numbers are what this code reproduces.
     netpg_balance: dict[str, Any] = field(
-        default_factory=lambda: dict(alpha0=0.1, samples_per_run=4)
+        default_factory=lambda: dict(
+            alpha0=0.1, samples_per_run=4, step_rule="plain", truncation="terminate"
+        )
     )
-    """Keyword arguments of ``make_dropin_netpg`` for NetPG on ``balance`` (untuned)."""
+    """Keyword arguments of ``make_dropin_netpg`` for NetPG on ``balance`` (untuned; the
+    paper's plain step and the former truncation treatment, see the comment above)."""
     quick: bool = False
     """Tiny budgets (the test suite's run)."""
 
