@@ -16,6 +16,7 @@ import contextlib
 
 import pytest
 import torch
+from torch.overrides import TorchFunctionMode
 
 from netpg_torchrl.baselines import PPOConfig, PPOTrainer
 from netpg_torchrl.envs import NewsvendorEnv
@@ -51,47 +52,47 @@ class HostRead(AssertionError):
     pass
 
 
+_HOST_READS = {
+    torch.Tensor.__bool__,
+    torch.Tensor.__int__,
+    torch.Tensor.__float__,
+    torch.Tensor.item,
+    torch.Tensor.tolist,
+    torch.Tensor.numpy,
+    torch.Tensor.cpu,
+    torch.Tensor.nonzero,
+    torch.nonzero,
+}
+_INDEXING = {torch.Tensor.__getitem__, torch.Tensor.__setitem__}
+
+
+class _NoHostReads(TorchFunctionMode):
+    """Raises :class:`HostRead` on every op in ``_HOST_READS`` and on boolean-mask indexing."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = getattr(func, "__name__", str(func))
+        if func in _HOST_READS:
+            raise HostRead(f"host read: Tensor.{name}")
+        if func in _INDEXING and len(args) > 1:
+            idx = args[1]
+            parts = idx if isinstance(idx, tuple) else (idx,)
+            if any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts):
+                raise HostRead(f"host read: boolean-mask Tensor.{name}")
+        return func(*args, **(kwargs or {}))
+
+
 @contextlib.contextmanager
 def no_host_reads():
     """Fail on the tensor operations that make a GPU sync with the host.
 
-    Python-level patches of ``torch.Tensor``: ``bool()``, ``int()``, ``float()``,
-    ``.item()``, ``.tolist()``, ``.numpy()``, ``.cpu()``, ``nonzero`` and indexing or
-    assigning with a boolean mask. A CPU stand-in for ``set_sync_debug_mode("error")``.
+    ``bool()``, ``int()``, ``float()``, ``.item()``, ``.tolist()``, ``.numpy()``,
+    ``.cpu()``, ``nonzero`` and indexing or assigning with a boolean mask, seen through a
+    ``TorchFunctionMode`` (a CPU stand-in for ``set_sync_debug_mode("error")``). Not by
+    patching ``torch.Tensor``: a Python-level ``__getitem__`` on it cannot be undone and
+    makes ``torch.tensor([t])`` treat 0-d tensors as sequences for the rest of the process.
     """
-    T = torch.Tensor
-    saved = {}
-
-    def trip(name):
-        def f(*a, **k):
-            raise HostRead(f"host read: Tensor.{name}")
-
-        return f
-
-    def masked(orig, name):
-        def f(self, idx, *rest):
-            parts = idx if isinstance(idx, tuple) else (idx,)
-            if any(isinstance(p, torch.Tensor) and p.dtype == torch.bool for p in parts):
-                raise HostRead(f"host read: boolean-mask Tensor.{name}")
-            return orig(self, idx, *rest)
-
-        return f
-
-    names = ("__bool__", "__int__", "__float__", "item", "tolist", "numpy", "cpu", "nonzero")
-    for name in names:
-        saved[name] = getattr(T, name)
-        setattr(T, name, trip(name))
-    for name in ("__getitem__", "__setitem__"):
-        saved[name] = getattr(T, name)
-        setattr(T, name, masked(saved[name], name))
-    saved_nonzero = torch.nonzero
-    torch.nonzero = trip("torch.nonzero")
-    try:
+    with _NoHostReads():
         yield
-    finally:
-        for name, f in saved.items():
-            setattr(T, name, f)
-        torch.nonzero = saved_nonzero
 
 
 def test_the_guard_trips_on_each_host_read():  # the guard itself can fail

@@ -256,7 +256,8 @@ class FusedBackend:
         """
         first = self.trainer.it.clone()
         self._it_at_stop = None
-        metrics = self.trainer.run(_check_n(n), progress=progress)[:, 0].cpu()  # [n, C=1, R] -> [n, R]
+        # [n, C=1, R] -> [n, R], on the CPU for the result files
+        metrics = self.trainer.run(_check_n(n), progress=progress)[:, 0].cpu()
         done = n
         if self._it_at_stop is not None:
             done = max(0, min(int((self._it_at_stop - first).min()), n))
