@@ -17,10 +17,11 @@ estimator and prints why. The uniform random policy, the initial policies and th
 trained ones are evaluated with the same Monte Carlo budget (same env factory,
 horizon, episodes, seed) and the discounted team returns are printed.
 
-    python examples/pettingzoo_netpg.py                      # newsvendor, ~2 min on one thread
-    python examples/pettingzoo_netpg.py --env simple_spread  # ~4-5 min
+    python examples/pettingzoo_netpg.py                      # newsvendor, 7.6 min measured on 2 loaded cores
+    python examples/pettingzoo_netpg.py --env simple_spread  # ~4-5 min at the former 15-step training limit
 
-Measured (one seed, 4 runs): the newsvendor's trained policies beat the random one;
+Measured (one seed, 4 runs): the newsvendor's trained policies beat the random one
+(-0.526 +- 0.026 against -0.956 +- 0.023, trained without a time limit);
 on simple_spread 60 iterations (7680 two-horizon samples) do *not* improve on
 random -- the paper's estimator uses one ``(s_T1, a_T1)`` per trajectory, far
 fewer gradient samples per env step than PPO-style methods; it runs, it does not
@@ -40,15 +41,21 @@ from netpg_torchrl.envs import NewsvendorParallelEnv
 from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.trainers import make_dropin_netpg
 
-# Per env: agents, episode length, discount, samples M per run and iteration, step
-# size alpha0 (plain SGD on the surrogate, decayed as alpha0 / sqrt(t)), iterations.
+# Per env: agents, evaluation episode length, training time limit, discount, samples M
+# per run and iteration, step size alpha0 (plain SGD on the surrogate, decayed as
+# alpha0 / sqrt(t)), iterations. The training envs get a time limit far above
+# 1/(1-gamma) (none for the newsvendor, whose game is the paper's infinite-horizon one):
+# these envs cannot be reset to a state, so a two-horizon sample that a time limit cuts
+# can only be dropped (truncation="auto"; see the collector's `cut_fraction`).
 DEFAULTS = {
-    "newsvendor": dict(n_agents=3, horizon=25, gamma=0.9, samples=8, alpha0=0.1, iterations=60),
-    "simple_spread": dict(n_agents=3, horizon=15, gamma=0.8, samples=16, alpha0=0.1, iterations=60),
-}
+    "newsvendor": dict(n_agents=3, horizon=25, train_horizon=None, gamma=0.9, samples=8,
+                       alpha0=0.1, iterations=60),
+    "simple_spread": dict(n_agents=3, horizon=15, train_horizon=150, gamma=0.8, samples=16,
+                          alpha0=0.1, iterations=60),
+}  # fmt: skip
 
 
-def make_env_fn(name: str, n_agents: int, horizon: int):
+def make_env_fn(name: str, n_agents: int, horizon: int | None):
     def env_fn(*, n_envs: int, seed: int) -> PettingZooWrapper:
         if name == "newsvendor":
             pz = NewsvendorParallelEnv(n_agents=n_agents, max_steps=horizon)
@@ -70,13 +77,15 @@ def run(name: str, args) -> None:
         cfg[k] for k in ("iterations", "alpha0", "horizon", "gamma")
     )
     env_fn = make_env_fn(name, cfg["n_agents"], horizon)
+    train_fn = make_env_fn(name, cfg["n_agents"], cfg["train_horizon"])
     print(f"\n=== {name}: {cfg}")
     trainer = make_dropin_netpg(
-        env_fn,
+        train_fn,
         n_replications=args.replications,
         samples_per_run=cfg["samples"],
         gamma=gamma,
         alpha0=alpha0,
+        step_rule=args.step_rule,
         seed=args.seed,
     )
 
@@ -154,6 +163,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=float,
         default=None,
         help=f"initial step size, alpha_t = alpha0 / t^0.5 ({_per_env('alpha0')})",
+    )
+    p.add_argument(
+        "--step-rule",
+        choices=("plain", "normalized"),
+        default="plain",
+        help="the paper's plain alpha_t steps (what the README's numbers were tuned and "
+        "measured with) or the drop-in builder's default, steps relative to the running "
+        "gradient scale",
     )
     p.add_argument(
         "--gamma", type=float, default=None, help=f"discount factor ({_per_env('gamma')})"

@@ -45,6 +45,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--alpha0", type=float, default=0.1, help="initial step size (alpha_t = alpha0 / t^0.5)"
     )
+    p.add_argument(
+        "--step-rule",
+        choices=("plain", "normalized"),
+        default="plain",
+        help="the paper's plain alpha_t steps (what the README's numbers were tuned and "
+        "measured with) or the drop-in builder's default, steps relative to the running "
+        "gradient scale (then try --alpha0 0.05)",
+    )
     p.add_argument("--gamma", type=float, default=0.9, help="discount factor gamma")
     p.add_argument(
         "--estimator",
@@ -85,6 +93,7 @@ def main(argv: list[str] | None = None) -> None:
         estimator=None if args.estimator == "auto" else args.estimator,
         gamma=args.gamma,
         alpha0=args.alpha0,
+        step_rule=args.step_rule,
         coupled=not args.independent,
         seed=args.seed,
     )

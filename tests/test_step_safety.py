@@ -97,7 +97,7 @@ def _own_sq(leaves, n):
 def test_normalized_update_is_alpha_over_running_scale_times_gradient():
     trainer = _dropin(coupled=False, alpha0=0.3, seed=1)  # no consensus: the step alone
     assert trainer.step_rule == "normalized"
-    assert _dropin().alpha0 == 0.2  # the default alpha0 of the normalised rule
+    assert _dropin().alpha0 == 0.05  # the default alpha0 of the normalised rule
     copies = trainer.copies
     norms = []
     for t in range(1, 4):

@@ -192,7 +192,12 @@ def make_dropin_netpg(
             least ``grad_norm_t / 10``, so no step is longer than ``10 alpha_t``), so
             ``alpha0`` is a length in parameter space (about how far an agent's
             parameters move at ``t = 1``) and the same default suits envs with rewards of
-            any scale; ``alpha0=None`` gives ``0.2``. ``step_rule="plain"`` is the
+            any scale; ``alpha0=None`` gives ``0.05`` (on VMAS navigation, 2 agents,
+            64x64 Gaussian heads, 4 runs x 32 samples, 150 iterations, the trained team
+            return was +0.047 at 0.05, +0.025 at 0.02 and -0.099, below random, at
+            0.2; on the 8-agent finite game 0.2 learned faster: it depends on the head,
+            so tune it, and use a larger one for small linear heads, e.g.
+            ``examples/finite_mpg_netpg.py``'s 2.0). ``step_rule="plain"`` is the
             paper's eq. ``eq_pg`` exactly (``alpha0=None``: the former default ``0.1``,
             which on ``FiniteMarkovPotentialGame(n_agents=8, n_states=2, n_actions=4)``,
             4 runs, drove the mean gradient norm from 9.2 to 1120 in 7 iterations while
@@ -278,7 +283,7 @@ def make_dropin_netpg(
         raise ValueError(f"baseline_warmup={baseline_warmup!r} must be an int >= 0.")
     if baseline_warmup < 0:
         raise ValueError(f"baseline_warmup={baseline_warmup} must be >= 0.")
-    default_alpha0 = {"normalized": 0.2, "plain": 0.1}  # by step_rule, see the docstring
+    default_alpha0 = {"normalized": 0.05, "plain": 0.1}  # by step_rule, see the docstring
     if step_rule not in default_alpha0:
         raise ValueError(
             f"step_rule={step_rule!r} must be one of {list(default_alpha0)}: 'normalized' (steps "
