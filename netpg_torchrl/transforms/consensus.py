@@ -103,19 +103,12 @@ def consensus_mix(
             f"weights must have shape {expected}, got "
             f"{tuple(getattr(weights, 'shape', ()))} (owner_specific={owner_specific})."
         )
-    n_batch = (weights.ndim - w_core + 2) if param_ndim is None else copies.ndim - param_ndim
-    if not 2 <= n_batch <= copies.ndim:
-        raise ValueError(
-            f"cannot place the [N_holder, N_owner] dims of copies {tuple(copies.shape)} "
-            f"(param_ndim={param_ndim}, weights {tuple(weights.shape)}); pass "
-            "param_ndim=len(P) for copies [*R, N, N, *P]."
-        )
-    n = copies.shape[n_batch - 1]
-    if copies.shape[n_batch - 2] != n:
-        raise ValueError(
-            f"copies dims {n_batch - 2} and {n_batch - 1} must be [N_holder, N_owner] with "
-            f"N_holder == N_owner, got shape {tuple(copies.shape)}; check param_ndim."
-        )
+    n_batch, n = _holder_owner_dims(
+        copies,
+        (weights.ndim - w_core + 2) if param_ndim is None else copies.ndim - param_ndim,
+        param_ndim,
+        f"weights {tuple(weights.shape)}",
+    )
     if weights.shape[-w_core:] != (n,) * w_core:
         raise ValueError(
             f"weights shape {tuple(weights.shape)} must end in {(n,) * w_core} for N={n} "
@@ -209,19 +202,12 @@ def consensus_mix_sparse(
             f"neighbors.index (int64) and neighbors.weight must share a shape [*R, N, D], got "
             f"{tuple(index.shape)} ({index.dtype}) and {tuple(weight.shape)}."
         )
-    n_batch = index.ndim if param_ndim is None else copies.ndim - param_ndim
-    if not 2 <= n_batch <= copies.ndim:
-        raise ValueError(
-            f"cannot place the [N_holder, N_owner] dims of copies {tuple(copies.shape)} "
-            f"(param_ndim={param_ndim}, neighbors {tuple(index.shape)}); pass "
-            "param_ndim=len(P) for copies [*R, N, N, *P]."
-        )
-    n = copies.shape[n_batch - 1]
-    if copies.shape[n_batch - 2] != n:
-        raise ValueError(
-            f"copies dims {n_batch - 2} and {n_batch - 1} must be [N_holder, N_owner] with "
-            f"N_holder == N_owner, got shape {tuple(copies.shape)}; check param_ndim."
-        )
+    n_batch, n = _holder_owner_dims(
+        copies,
+        index.ndim if param_ndim is None else copies.ndim - param_ndim,
+        param_ndim,
+        f"neighbors {tuple(index.shape)}",
+    )
     if index.shape[-2] != n:
         raise ValueError(
             f"neighbors shape {tuple(index.shape)} must be [*R, {n}, D] for N={n} agents."
@@ -686,3 +672,22 @@ class ConsensusTransform(Transform):
             f"inplace={self.inplace}, "
             f"step={self.step_count.tolist()})"
         )
+
+
+def _holder_owner_dims(
+    copies: torch.Tensor, n_batch: int, param_ndim: int | None, what: str
+) -> tuple[int, int]:
+    """Checks that ``copies`` dims ``n_batch - 2, n_batch - 1`` are ``[N, N]``; returns ``(n_batch, N)``."""
+    if not 2 <= n_batch <= copies.ndim:
+        raise ValueError(
+            f"cannot place the [N_holder, N_owner] dims of copies {tuple(copies.shape)} "
+            f"(param_ndim={param_ndim}, {what}); pass param_ndim=len(P) for copies "
+            "[*R, N, N, *P]."
+        )
+    n = copies.shape[n_batch - 1]
+    if copies.shape[n_batch - 2] != n:
+        raise ValueError(
+            f"copies dims {n_batch - 2} and {n_batch - 1} must be [N_holder, N_owner] with "
+            f"N_holder == N_owner, got shape {tuple(copies.shape)}; check param_ndim."
+        )
+    return n_batch, n
