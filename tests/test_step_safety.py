@@ -210,3 +210,18 @@ def test_resume_restores_the_running_scale():
     assert not torch.equal(third.train(2)["step_scale"], full["step_scale"][2:])
     with pytest.raises(ValueError, match="step rule"):
         _dropin(seed=3, step_rule="plain").load_state_dict(state)
+
+
+def test_normalized_step_state_lives_on_the_gradients_device():
+    # "meta" stands in for CUDA here: a [R] CPU tensor mixed with it raises, as on a GPU
+    step = NormalizedStep(torch.Size([3]), device="meta")
+    g = torch.ones(3, device="meta")
+    assert step.scale(g).device.type == "meta"
+    step.update(g)
+    assert step.avg.device.type == step.n_seen.device.type == "meta"
+    cpu = NormalizedStep(torch.Size([3]))
+    cpu.update(torch.ones(3))
+    step.load_state_dict(cpu.state_dict())  # a checkpoint is loaded on the CPU
+    assert step.avg.device.type == step.n_seen.device.type == "meta"
+    with pytest.raises(RuntimeError):  # negative control: CPU state with device tensors
+        NormalizedStep(torch.Size([3]), device="cpu").avg + g

@@ -302,6 +302,23 @@ def test_a_trial_with_a_checkpoint_is_resumed_and_matches_an_uninterrupted_run(t
     assert rec["series"] == fresh["series"]  # the resumed trial is the uninterrupted one
 
 
+def test_a_finished_checkpoint_of_another_configuration_is_not_read_back_as_done(tmp_path):
+    # a trial ran to the end (checkpoint with all its iterations) but its record was lost;
+    # the file then changes a field that does not change the trial id (beta): the trial
+    # must fail naming the field, not report the old run's curves under the new config
+    base = {"n_replications": 2, "n_iterations": 2, "checkpoint_every": 1, "backend": "torchrl",
+            "logger": ["csv"], "plot": False, "beta": 0.5}  # fmt: skip
+    spec = load_sweep({"name": "ck", "base": base, "seeds": [0]})
+    (trial,) = spec.trials
+    tdir = tmp_path / "trials" / trial.trial_id
+    NetPGKind.run(trial.config, TrialContext(tdir, exp_name="ck", group="ck/base"))
+    assert read_record(tdir) is None and (tdir / "run" / "checkpoint.pt").is_file()
+    changed = load_sweep({"name": "ck", "base": {**base, "beta": 0.9}, "seeds": [0]})
+    assert changed.trials[0].trial_id == trial.trial_id
+    (rec,) = run_sweep(changed, tmp_path, InlineRunner(), log=None).records
+    assert rec["status"] == "failed" and "beta" in rec["error"], rec
+
+
 def test_a_comparison_trial_is_the_comparisons_own_run(tmp_path):
     """kind: comparison runs runs.comparison.run_trial (here IPPO, one seed, a tiny budget):
     its series are that trial's evaluations, and they are logged (CSV) per point."""

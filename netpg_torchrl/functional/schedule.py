@@ -25,7 +25,8 @@ common random step ``alpha_t / s_t``; ``s_t`` is computed from iterations ``< t`
 Lemma ``lem_iter`` and the step direction stays unbiased), except until a run's first
 non-zero gradient, where ``s_t`` is the current norm (one effective step; no limit
 statement depends on finitely many steps), and except where the cap binds (``s_t >= ||g_t|| / cap``, which
-bounds every step by ``cap * alpha_t``: not predictable; the argument needs it to bind
+bounds the agents' mean step length by ``cap * alpha_t``, ``||g_t||`` being the mean of
+the agents' gradient norms: not predictable; the argument needs it to bind
 only finitely often). The theorems' steps carry over *under the condition* that
 ``s_t`` stays in ``[c, C]`` for constants ``0 < c <= C < inf`` (then
 ``alpha_t / C <= alpha_t / s_t <= alpha_t / c`` satisfies as_step's summability
@@ -116,7 +117,9 @@ def normalizer(
     ``n_seen`` earlier non-zero gradient norms folded into ``avg`` by
     :func:`running_sq_norm` (bias-corrected as in Adam); where ``n_seen = 0`` the first
     term is ``grad_norm``, the current norm. The ``cap`` term (``None``: none) bounds the
-    step: ``(alpha_t / s_t) * grad_norm <= cap * alpha_t`` whatever the history, e.g.
+    step: ``(alpha_t / s_t) * grad_norm <= cap * alpha_t`` whatever the history (with
+    ``grad_norm`` the agents' mean norm, so this bounds the mean step; one agent's step
+    can be up to ``N`` times longer), e.g.
     after a run of near-zero gradients; it uses the current norm, so it is not
     predictable and biases the step's mean in the iterations where it binds (only when
     this iteration's norm exceeds ``cap`` times the running scale). Shapes: ``avg``,

@@ -67,8 +67,11 @@ class NormalizedStep:
         shape: the run dims ``[*R]``.
         decay: the moving average's decay ``rho`` in ``[0, 1)`` (``0``: the last norm).
         eps: the floor of ``s_t`` (the ``c > 0`` of the convergence condition).
-        cap: ``s_t >= grad_norm_t / cap``, so no step is longer than ``cap * alpha_t``
-            (mean over agents); ``None`` for no cap.
+        cap: ``s_t >= grad_norm_t / cap`` with ``grad_norm_t`` the mean over the run's
+            agents of their gradient norms, so the agents' *mean* step length is at most
+            ``cap * alpha_t`` (one agent's may be up to ``N`` times that); ``None`` for no
+            cap.
+        device: where the running state lives (the copies' device).
     """
 
     def __init__(
@@ -78,24 +81,30 @@ class NormalizedStep:
         decay: float = 0.9,
         eps: float = 1e-8,
         cap: float | None = 10.0,
+        device: torch.device | str | None = None,
     ):
         self.decay = _check_unit_interval("step_scale_decay", decay)
         self.eps = _check_positive("step_scale_eps", eps)
         self.cap = None if cap is None else _check_positive("step_scale_cap", cap)
-        self.avg = torch.zeros(shape)
-        self.n_seen = torch.zeros(shape, dtype=torch.int64)
+        self.avg = torch.zeros(shape, device=device)
+        self.n_seen = torch.zeros(shape, dtype=torch.int64, device=device)
 
     def scale(self, grad_norm: torch.Tensor) -> torch.Tensor:
         """``s_t`` ``[*R]`` for this iteration's gradient norm ``grad_norm`` ``[*R]``."""
         return normalizer(
-            self.avg.to(grad_norm), self.n_seen, grad_norm, self.decay, self.eps, self.cap
+            self.avg.to(grad_norm),
+            self.n_seen.to(grad_norm.device),
+            grad_norm,
+            self.decay,
+            self.eps,
+            self.cap,
         )
 
     def update(self, grad_norm: torch.Tensor) -> None:
         """Fold this iteration's non-zero gradient norms ``[*R]`` into the average."""
         g = grad_norm.detach()
         self.avg = running_sq_norm(self.avg.to(g), g, self.decay)
-        self.n_seen = self.n_seen + (g > 0).to(torch.int64)
+        self.n_seen = self.n_seen.to(g.device) + (g > 0).to(torch.int64)
 
     def state_dict(self) -> dict:
         return {"avg": self.avg.clone(), "n_seen": self.n_seen.clone()}
@@ -106,5 +115,5 @@ class NormalizedStep:
                 f"step scale state has shape {tuple(state['avg'].shape)}, this trainer's runs "
                 f"are {tuple(self.avg.shape)}."
             )
-        self.avg = state["avg"].clone()
-        self.n_seen = state["n_seen"].clone()
+        self.avg = state["avg"].to(self.avg.device, copy=True)
+        self.n_seen = state["n_seen"].to(self.n_seen.device, copy=True)

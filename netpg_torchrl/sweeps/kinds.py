@@ -108,12 +108,13 @@ class NetPGKind:
         Resume: a ``run/checkpoint.pt`` left by an interrupted trial is continued
         (``resume=True``: same config, checked by ``run_experiment``); one that already
         holds all ``n_iterations`` (the trial ended but its record was not written) is
-        read back without running. Without a checkpoint the run directory is started
+        read back without running, after the same compatibility check. Without a checkpoint the run directory is started
         afresh (``overwrite=True``: a fused run, or one stopped before its first
         checkpoint, keeps nothing to resume).
         """
         from netpg_torchrl.runs.checkpoint import (
             CHECKPOINT_NAME,
+            check_compatible,
             load_checkpoint,
             metrics_from_checkpoint,
         )
@@ -130,6 +131,9 @@ class NetPGKind:
         cfg = ExperimentConfig(NetPGConfig(**sec["netpg"]), RunConfig(**run))
         if resume:
             data = load_checkpoint(ckpt)
+            # the same check run_experiment makes on resume: a checkpoint written for
+            # another configuration (same trial id) is an error, never read back as done
+            check_compatible(data["config"], cfg.to_dict())
             saved = metrics_from_checkpoint(data)
             if saved is not None and saved.shape[0] >= cfg.run.n_iterations:
                 return {

@@ -189,7 +189,8 @@ def make_dropin_netpg(
             ``step_rule="normalized"`` (the default) the step is
             ``(alpha_t / s_t) hat(nabla)_i u_i``, ``s_t`` the running RMS of the earlier
             iterations' non-zero gradient norms of the run (metric ``step_scale``; at
-            least ``grad_norm_t / 10``, so no step is longer than ``10 alpha_t``), so
+            least ``grad_norm_t / 10``, ``grad_norm_t`` the agents' mean norm, so the agents'
+            mean step is at most ``10 alpha_t``), so
             ``alpha0`` is a length in parameter space (about how far an agent's
             parameters move at ``t = 1``) and the same default suits envs with rewards of
             any scale; ``alpha0=None`` gives ``0.05`` (on VMAS navigation, 2 agents,

@@ -106,8 +106,8 @@ class NetPGTrainer:
             the convergence guarantee, and under which condition:
             :mod:`netpg_torchrl.functional.schedule`.
         step_scale_decay, step_scale_eps, step_scale_cap: the moving average's decay,
-            the floor of ``s_t`` and its cap ratio (``s_t >= grad_norm_t / cap``: no step
-            longer than ``cap * alpha_t``; ``None``: no cap), ``"normalized"`` only.
+            the floor of ``s_t`` and its cap ratio (``s_t >= grad_norm_t / cap``, ``grad_norm_t``
+            the agents' mean norm: the mean step is at most ``cap * alpha_t``; ``None``: no cap), ``"normalized"`` only.
         max_grad_norm: optional clip of each agent's gradient norm
             ``||hat(nabla)_i u_i||`` to at most this (after the rule's scaling: with
             ``"normalized"`` it clips the scaled gradient). Biased whenever it binds.
@@ -217,7 +217,13 @@ class NetPGTrainer:
         self.device = next(iter(self.copies.values(True, True))).device
         self.step_rule = step_rule
         self.step_scale = (
-            NormalizedStep(rep, decay=step_scale_decay, eps=step_scale_eps, cap=step_scale_cap)
+            NormalizedStep(
+                rep,
+                decay=step_scale_decay,
+                eps=step_scale_eps,
+                cap=step_scale_cap,
+                device=self.device,
+            )
             if step_rule == "normalized"
             else None
         )
@@ -383,9 +389,9 @@ class NetPGTrainer:
                 )
             if self.step_scale is not None:
                 self.step_scale.load_state_dict(step_state["scale"])
-            self._grad_history = [g.clone() for g in step_state["grad_history"]]
+            self._grad_history = [g.to(self.device, copy=True) for g in step_state["grad_history"]]
             self._growth_warned = bool(step_state["growth_warned"])
-            self.pending_env_steps = step_state["pending_env_steps"].clone()
+            self.pending_env_steps = step_state["pending_env_steps"].to(self.device, copy=True)
         self.iteration = int(state["iteration"])
 
     def _scale_gradients(self, sq_norms: torch.Tensor, grad_norm: torch.Tensor) -> torch.Tensor:
