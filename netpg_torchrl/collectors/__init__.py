@@ -1,6 +1,7 @@
-"""The two-horizon episodic collector (Algorithm ``alg_est_PG``)."""
+"""The two-horizon episodic collectors (Algorithm ``alg_est_PG``): synchronous and job-queue."""
 
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
+from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.state import resolve_state_keys
 from netpg_torchrl.collectors.truncation import (
     TRUNCATIONS,
@@ -17,6 +18,7 @@ from netpg_torchrl.collectors.two_horizon import (
 __all__ = [
     "ESTIMATORS",
     "Estimator",
+    "JobQueueCollector",
     "TRUNCATIONS",
     "TwoHorizonCollector",
     "check_gamma",

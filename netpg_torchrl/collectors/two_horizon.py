@@ -188,14 +188,9 @@ class TwoHorizonCollector:
         self.estimator = estimator
         self.draws = _check_draws(t1_draws)
         self.windows = lanes_for(estimator)  # per draw: Q (+ V) (+ next V)
-        self.lanes = lanes_for(estimator, self.draws)
         bs = env.batch_size
-        if len(bs) < 1 or bs[-1] != self.lanes:
-            raise ValueError(
-                f"env.batch_size={tuple(bs)} must end with the {self.lanes} rollout lane(s) the "
-                f"{estimator!r} estimator needs with t1_draws={self.draws}: build the env with "
-                f"batch_size=[*replications, {self.lanes}]."
-            )
+        self._check_batch(bs, estimator)
+        self.lanes = self._lane_count(bs, estimator)
         self.env = env
         self.policy = policy
         self.generator = generator
@@ -206,7 +201,7 @@ class TwoHorizonCollector:
         self.postproc = postproc
         self.replication_shape = bs[:-1]
         keys, problem = resolve_state_keys(env, state_keys)
-        if self.lanes > 1 and problem is not None:
+        if self.windows > 1 and problem is not None:
             raise ValueError(
                 f"estimator={estimator!r} needs value rollouts from a saved state, but {problem}. "
                 "Use estimator='q', or a learned baseline (see netpg_torchrl.objectives)."
@@ -228,6 +223,20 @@ class TwoHorizonCollector:
         self._end_keys = {
             n: _flag_keys(env.done_keys, n) for n in ("done", "terminated", "truncated")
         }
+
+    def _check_batch(self, bs: torch.Size, estimator: str) -> None:
+        """Raise unless the env's batch ``bs`` ends with the lanes this collector steps."""
+        lanes = lanes_for(estimator, self.draws)
+        if len(bs) < 1 or bs[-1] != lanes:
+            raise ValueError(
+                f"env.batch_size={tuple(bs)} must end with the {lanes} rollout lane(s) the "
+                f"{estimator!r} estimator needs with t1_draws={self.draws}: build the env with "
+                f"batch_size=[*replications, {lanes}]."
+            )
+
+    def _lane_count(self, bs: torch.Size, estimator: str) -> int:
+        """The lanes per replication, ``bs[-1]``: here fixed by the estimator and the draws."""
+        return lanes_for(estimator, self.draws)
 
     def __iter__(self):
         while True:
@@ -285,7 +294,7 @@ class TwoHorizonCollector:
                 # a restarted lane is as alive as the main lane it copies: a value lane
                 # that ended during its own burn-in counts again from s_T1 / s_T1+1
                 alive = torch.where(restarted, alive[..., :1], alive)
-            td = self.policy(td)
+            td = self._act(td)
             hit = t in t1_times
             if hit:
                 at_t1 = t1 == t  # [*R, D]
@@ -358,6 +367,12 @@ class TwoHorizonCollector:
         env_steps[..., 0] = steps * lanes
         out.set("env_steps", env_steps)
         return out
+
+    def _act(self, td: TensorDictBase) -> TensorDictBase:
+        """The policy's action for every lane; a :class:`~netpg_torchrl.modules.CoupledPolicy`
+        writes only the action (its ``sample``: the same draws, no log-probabilities, which
+        the loss recomputes from the saved ``s_T1``, ``a_T1``)."""
+        return getattr(self.policy, "sample", self.policy)(td)
 
     def _main_lane(self, td: TensorDictBase) -> TensorDictBase:
         """The score inputs of the main lane, ``[*R]``, seen by every draw: ``[*R, D]``."""

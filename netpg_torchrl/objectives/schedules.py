@@ -100,11 +100,19 @@ class NormalizedStep:
             self.cap,
         )
 
-    def update(self, grad_norm: torch.Tensor) -> None:
-        """Fold this iteration's non-zero gradient norms ``[*R]`` into the average."""
+    def update(self, grad_norm: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+        """Fold this iteration's non-zero gradient norms ``[*R]`` into the average.
+
+        ``mask`` (bool ``[*R]``): only those runs take the step (runs that advance at
+        their own pace); the others keep their state.
+        """
         g = grad_norm.detach()
-        self.avg = running_sq_norm(self.avg.to(g), g, self.decay)
-        self.n_seen = self.n_seen.to(g.device) + (g > 0).to(torch.int64)
+        avg = running_sq_norm(self.avg.to(g), g, self.decay)
+        seen = self.n_seen.to(g.device) + (g > 0).to(torch.int64)
+        if mask is not None:
+            avg = torch.where(mask, avg, self.avg.to(g))
+            seen = torch.where(mask, seen, self.n_seen.to(g.device))
+        self.avg, self.n_seen = avg, seen
 
     def state_dict(self) -> dict:
         return {"avg": self.avg.clone(), "n_seen": self.n_seen.clone()}

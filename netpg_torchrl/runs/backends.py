@@ -182,8 +182,16 @@ class TorchRLBackend:
         return self.trainer.iteration
 
     def advance(self, n: int, *, progress: bool = False) -> TensorDictBase:
-        """One iteration (``trainer.step()``), ``[1, *R]``: the run loop may checkpoint after it."""
+        """One iteration (``trainer.step()``), ``[1, *R]``: the run loop may checkpoint after it.
+
+        With ``collector="queue"`` one iteration of *every* run (``trainer.train(1)``):
+        the runs that finish first wait for the others, so that the run loop sees whole
+        rows and checkpoints with no job in flight. A resumed queue run restarts its
+        lanes, so it is not bit-identical to an uninterrupted one.
+        """
         _check_n(n)
+        if self.trainer.asynchronous:
+            return self.trainer.train(1)
         return self.trainer.step().unsqueeze(0)
 
     def guard_tensors(self, metrics: TensorDictBase) -> dict[str, torch.Tensor | None]:

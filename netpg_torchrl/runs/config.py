@@ -206,6 +206,12 @@ class NetPGConfig:
     """scale the gradient by 1/(1-gamma): unbiased for grad u_i when beliefs are exact (see NetPGLoss)."""
     device: str = "cpu"
     """torch device of the run: "cpu" (default), "cuda", "cuda:1" or "auto" (CUDA when available)."""
+    collector: Literal["sync", "queue"] = "sync"
+    """backend 'torchrl': 'sync', every run's sample in one batch per iteration (the paper's loop), or 'queue', a job queue on lanes_per_run lanes per run, each run at its own pace (JobQueueCollector; same algorithm, other draws). The fused engine always runs a job queue."""
+    lanes_per_run: int = 1
+    """env lanes per run of collector='queue' (1 keeps every lane busy)."""
+    ready_fraction: float = 0.25
+    """collector='queue': a collect returns once this share of the runs in progress is ready."""
 
     def __post_init__(self) -> None:
         self.n_agents = _check_int("n_agents", self.n_agents, 2)
@@ -235,6 +241,14 @@ class NetPGConfig:
             if name != "n_agents":
                 setattr(self, name, float(getattr(game, name)))
         self.unbiased_scale = _check_bool("unbiased_scale", self.unbiased_scale)
+        _check_choice("collector", self.collector, ("sync", "queue"))
+        self.lanes_per_run = _check_int("lanes_per_run", self.lanes_per_run, 1)
+        self.ready_fraction = _check_real("ready_fraction", self.ready_fraction)
+        if not 0 < self.ready_fraction <= 1:
+            raise ValueError(
+                f"ready_fraction={self.ready_fraction} must be in (0, 1] (the share of the runs "
+                "that must be ready before a collect returns)."
+            )
         if not isinstance(self.device, str):
             raise ValueError(
                 f"device={self.device!r} must be a string such as 'cpu', 'cuda', 'cuda:1' or 'auto'."

@@ -39,6 +39,7 @@ from typing import Any, Literal
 
 from torchrl.envs import EnvBase
 
+from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.two_horizon import Truncation, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.batching import (
     BATCHED_MODES,
@@ -172,6 +173,9 @@ def make_dropin_netpg(
     unbiased_scale: bool = True,
     truncation: Truncation = "auto",
     t1_draws: int = 1,
+    collector: Literal["sync", "queue"] = "sync",
+    lanes_per_run: int | None = None,
+    ready_fraction: float = 0.25,
     device: str = "cpu",
     verbose: bool = True,
 ) -> NetPGTrainer:
@@ -255,7 +259,21 @@ def make_dropin_netpg(
             many). ``"terminate"`` is the old, biased treatment.
         t1_draws: ``D`` independent first horizons per main trajectory, each with its own
             ``T2`` window read from the same trajectory and its own value lanes
-            (unbiased, correlated; ``1`` is the paper's). Not with the learned baseline.
+            (unbiased, correlated; ``1`` is the paper's). Not with the learned baseline,
+            nor with ``collector="queue"``.
+        collector: ``"sync"`` (default): every run's ``M`` samples in one batch per
+            iteration (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`, env batch
+            ``[R, (M,) L]``: every lane steps until the slowest sample is done).
+            ``"queue"``: the same samples from a job queue on ``lanes_per_run`` lanes per
+            run (env batch ``[R, lanes_per_run]``), each run at its own pace
+            (:class:`~netpg_torchrl.collectors.JobQueueCollector`; the trainer steps the
+            runs whose samples are in): most lane-steps do work, other random draws.
+        lanes_per_run: env lanes per run for ``collector="queue"``; default
+            ``max(1, samples_per_run // 4)`` (a run's jobs queue on them, so its lanes
+            rarely wait for its slowest sample; more lanes per run finish an iteration
+            in fewer steps, with more idle lane-steps).
+        ready_fraction: ``collector="queue"``: a collect returns once this share of the
+            runs in progress is ready (see :class:`~netpg_torchrl.collectors.JobQueueCollector`).
         device: where the env, the policy, the baseline and the action / horizon
             streams live (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"auto"``). Parameters are
             initialised on the CPU from ``seed`` and moved, so every device starts from
@@ -264,7 +282,10 @@ def make_dropin_netpg(
         verbose: print the estimator choice.
 
     Metrics: ``trainer.step()`` returns :data:`~netpg_torchrl.functional.metrics.TRAINER_METRICS`,
-    each ``[R]`` whatever ``samples_per_run`` (``env_steps`` sums a run's ``M`` samples).
+    each ``[R]`` whatever ``samples_per_run`` (``env_steps`` sums a run's ``M`` samples);
+    with ``collector="queue"`` also ``ready`` and ``run_iteration`` (a step holds the
+    rows of its ready runs; ``trainer.train(n)`` gives every run ``n`` iterations and
+    returns ``[n, R]`` rows by run iteration, as the synchronous loop does).
 
     Returns:
         a :class:`NetPGTrainer`; ``trainer.collector.env`` is the batched env,
@@ -299,18 +320,40 @@ def make_dropin_netpg(
         ("init", "actions", "horizons", "baseline"),
         device={"actions": device, "horizons": device},
     )
-    runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
+    if collector not in ("sync", "queue"):
+        raise ValueError(
+            f"collector={collector!r} must be 'sync' (one batch of every run per iteration) or "
+            "'queue' (a job queue, each run at its own pace)."
+        )
+    queue = collector == "queue"
+    if queue and t1_draws != 1:
+        raise ValueError(
+            f"t1_draws={t1_draws} is not supported with collector='queue': use "
+            "samples_per_run= for more samples per iteration, or collector='sync'."
+        )
+    if lanes_per_run is not None and not queue:
+        raise ValueError("lanes_per_run= is for collector='queue' (the sync lanes are fixed).")
+    if queue:
+        lanes_per_run = (
+            max(1, samples_per_run // 4)
+            if lanes_per_run is None
+            else check_count(lanes_per_run, "lanes_per_run")
+        )
+        runs = (n_replications,)
+    else:
+        runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
     if estimator is not None and estimator not in DROPIN_ESTIMATORS:
         raise ValueError(f"estimator={estimator!r} is not one of {DROPIN_ESTIMATORS}.")
     if estimator is None:
-        env = make_batched_env(env_fn, (*runs, 1), seed=seed, batched=batched)
+        first = lanes_per_run if queue else 1
+        env = make_batched_env(env_fn, (*runs, first), seed=seed, batched=batched)
         chosen, reason = choose_estimator(env)
-        if chosen == "advantage":  # rebuild with the value-rollout lane
+        if chosen == "advantage" and not queue:  # rebuild with the value-rollout lane
             env.close()
             lanes = lanes_for(chosen, t1_draws)
             env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)
     else:
-        lanes = lanes_for(_collector_estimator(estimator), t1_draws)
+        lanes = lanes_per_run if queue else lanes_for(_collector_estimator(estimator), t1_draws)
         env = make_batched_env(env_fn, (*runs, lanes), seed=seed, batched=batched)
         chosen, reason = choose_estimator(env, estimator)
     if chosen == "learned_baseline" and t1_draws != 1:
@@ -350,17 +393,24 @@ def make_dropin_netpg(
         if device.type != "cpu":
             baseline = baseline.to(device)
         baseline_loss = LearnedBaselineLoss(baseline)
-    collector = TwoHorizonCollector(
-        env,
-        policy,
+    common = dict(
         gamma=gamma,
         estimator=_collector_estimator(chosen),
         generator=streams["horizons"],
         group=group,
         reward_key=_reward_key(env, group),
         truncation=truncation,
-        t1_draws=t1_draws,
     )
+    if queue:
+        collector = JobQueueCollector(
+            env,
+            policy,
+            samples_per_run=samples_per_run,
+            ready_fraction=ready_fraction,
+            **common,
+        )
+    else:
+        collector = TwoHorizonCollector(env, policy, t1_draws=t1_draws, **common)
     loss = NetPGLoss(
         policy,
         estimator=_collector_estimator(chosen),

@@ -18,7 +18,12 @@ from netpg_torchrl.functional.metrics import (
     cut_fraction,
     mean_holder_norm,
 )
-from netpg_torchrl.functional.schedule import check_step_rule, clip_factor, grad_norm_growth
+from netpg_torchrl.functional.schedule import (
+    check_step_rule,
+    clip_factor,
+    grad_norm_growth,
+    step_size,
+)
 from netpg_torchrl.modules.beliefs import _diag
 from netpg_torchrl.objectives.learned_baseline import (
     LearnedBaseline,
@@ -232,10 +237,20 @@ class NetPGTrainer:
         self.growth_window = int(growth_window)
         self._grad_history: list[torch.Tensor] = []
         self._growth_warned = False
+        self._run_grad_history: torch.Tensor | None = None  # [window, R'] (asynchronous)
+        self._run_grad_count: torch.Tensor | None = None
         #: env steps of batches collected outside :meth:`step` (baseline warm-up via
         #: :meth:`fit_baseline`), ``[*R]``: added to the next iteration's ``env_steps``.
         self.pending_env_steps = torch.zeros(rep, device=self.device)
         self.iteration = 0
+        #: the collector hands over only the runs whose iteration is in (a
+        #: :class:`~netpg_torchrl.collectors.JobQueueCollector`): each run counts its own
+        #: iterations, and its step size and consensus step follow that count.
+        self.asynchronous = bool(getattr(collector, "asynchronous", False))
+        #: ``[*R]``: iterations each run has finished (all runs alike when synchronous).
+        self.run_iterations = torch.zeros(rep, dtype=torch.int64, device=self.device)
+        #: ``[*R]`` bool or None: the runs an asynchronous collector may start (train()).
+        self._active: torch.Tensor | None = None
         self.guard = guard
         self.baseline_loss = baseline_loss
         self.baseline_optimizer = None
@@ -313,6 +328,7 @@ class NetPGTrainer:
                 "grad_history": [g.clone() for g in self._grad_history],
                 "growth_warned": self._growth_warned,
                 "pending_env_steps": self.pending_env_steps.clone(),
+                "run_iterations": self.run_iterations.clone(),
             },
         }
 
@@ -392,24 +408,42 @@ class NetPGTrainer:
             self._grad_history = [g.to(self.device, copy=True) for g in step_state["grad_history"]]
             self._growth_warned = bool(step_state["growth_warned"])
             self.pending_env_steps = step_state["pending_env_steps"].to(self.device, copy=True)
+        runs = None if step_state is None else step_state.get("run_iterations")
+        if runs is None:
+            runs = torch.full_like(self.run_iterations, int(state["iteration"]))
+        self.run_iterations = runs.to(self.device, copy=True)
+        if self.asynchronous:
+            # the jobs in flight ran under the parameters before the load: drop them
+            self.collector.restart()
         self.iteration = int(state["iteration"])
 
-    def _scale_gradients(self, sq_norms: torch.Tensor, grad_norm: torch.Tensor) -> torch.Tensor:
+    def _scale_gradients(
+        self,
+        sq_norms: torch.Tensor,
+        grad_norm: torch.Tensor,
+        ready: torch.Tensor | None = None,
+        decay: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Applies the step rule and the clip to the copies' ``.grad`` in place; returns ``s_t`` ``[*R]``.
 
         Under ``"plain"`` without clipping the gradients are left untouched (bit-identical
-        to the paper's update).
+        to the paper's update). Asynchronous runs: only the ``ready`` runs' step
+        scales move, and ``decay`` ``[*R]`` (each run's ``1 / t^beta``, the optimizer's
+        ``lr`` staying ``alpha_0``) multiplies their gradients after the clip.
         """
         scale = torch.ones_like(grad_norm)
         factor = None  # [*R, N], multiplies holder i's gradient
         if self.step_scale is not None:
             scale = self.step_scale.scale(grad_norm)
-            self.step_scale.update(grad_norm)
+            self.step_scale.update(grad_norm, mask=ready)
             factor = (1.0 / scale).unsqueeze(-1).expand(sq_norms.shape)
         if self.max_grad_norm is not None:
             norms = sq_norms.sqrt() if factor is None else sq_norms.sqrt() * factor
             clip = clip_factor(norms, self.max_grad_norm)
             factor = clip if factor is None else factor * clip
+        if decay is not None:
+            d = decay.to(sq_norms.dtype).unsqueeze(-1).expand(sq_norms.shape)
+            factor = d if factor is None else factor * d
         if factor is not None:
             nb = self.copies.batch_dims
             for leaf in self.copies.values(include_nested=True, leaves_only=True):
@@ -418,7 +452,36 @@ class NetPGTrainer:
                     leaf.grad.mul_(f)
         return scale
 
-    def _check_growth(self, grad_norm: torch.Tensor, alpha: float) -> None:
+    def _run_growth_history(self, grad_norm: torch.Tensor, ready: torch.Tensor):
+        """Asynchronous runs: the series of :meth:`_check_growth` aligned by each run's lag.
+
+        Each run keeps its last ``growth_window`` non-zero norms (newest first); entry
+        ``k`` of the series is the mean over runs of their ``k``-th last norm, over the
+        runs that have the whole window (``None`` while no run has two). Pooling by
+        lag, not by trainer step, keeps a step whose ready runs happen to have larger
+        gradients from reading as growth.
+        """
+        g = grad_norm.detach().reshape(-1)
+        take = ready.reshape(-1) & (g > 0)
+        if self._run_grad_history is None:
+            self._run_grad_history = torch.zeros(self.growth_window, g.numel(), device=g.device)
+            self._run_grad_count = torch.zeros(g.numel(), dtype=torch.int64, device=g.device)
+        hist = self._run_grad_history
+        shifted = torch.cat([g.unsqueeze(0), hist[:-1]])
+        self._run_grad_history = torch.where(take, shifted, hist)
+        self._run_grad_count = self._run_grad_count + take
+        if not bool(take.any()):
+            return None
+        count = self._run_grad_count.clamp(max=self.growth_window)
+        lags = int(count.max())
+        if lags < 2:
+            return None
+        runs = count >= lags
+        return self._run_grad_history[:lags, runs].mean(-1).flip(0)  # oldest first
+
+    def _check_growth(
+        self, grad_norm: torch.Tensor, alpha: float, ready: torch.Tensor | None = None
+    ) -> None:
         """Warns once when the gradient norm grew ``growth_warning``-fold within the window.
 
         The tested series is ``grad_norm`` averaged over the runs whose gradient is not
@@ -431,14 +494,21 @@ class NetPGTrainer:
         """
         if self.growth_warning is None:
             return
-        live = grad_norm.detach().reshape(-1)
-        live = live[live > 0]  # runs without a valid sample have no gradient: no scale
-        if live.numel() == 0:
-            return
-        self._grad_history = [*self._grad_history, live.mean().reshape(1)][-self.growth_window :]
-        if self._growth_warned or len(self._grad_history) < 2:
-            return
-        history = torch.cat(self._grad_history)
+        if ready is not None:
+            history = self._run_growth_history(grad_norm, ready)
+            if history is None or self._growth_warned:
+                return
+        else:
+            live = grad_norm.detach().reshape(-1)
+            live = live[live > 0]  # runs without a valid sample have no gradient: no scale
+            if live.numel() == 0:
+                return
+            self._grad_history = [*self._grad_history, live.mean().reshape(1)][
+                -self.growth_window :
+            ]
+            if self._growth_warned or len(self._grad_history) < 2:
+                return
+            history = torch.cat(self._grad_history)
         growth = float(grad_norm_growth(history))
         if not growth >= self.growth_warning:
             return
@@ -468,7 +538,15 @@ class NetPGTrainer:
         ``env_steps`` is per run: summed over the run's ``samples_per_run`` samples,
         plus the steps of warm-up batches fitted since the previous iteration.
         """
-        batch = self.collector.collect()
+        ready = decay = None
+        if self.asynchronous:
+            batch = self.collector.collect(active=self._active)
+            rep = self.copies.batch_size[:-2]
+            ready = batch["ready"].reshape(*rep, -1).any(-1).to(self.device)
+            # alpha_t = alpha_0 / t^beta with each run's own t (eq. eq_pg, as_step)
+            decay = step_size(1.0, (self.run_iterations + 1).to(torch.float64), self.beta)
+        else:
+            batch = self.collector.collect()
         baseline = self.baseline
         if baseline is not None and getattr(self.collector, "postproc", None) is not baseline:
             batch = baseline(batch)  # b(s_T1) as fitted on earlier batches only
@@ -477,18 +555,31 @@ class NetPGTrainer:
         out["loss_netpg"].backward()
         sq_norms = holder_gradient_sq_norm(self.copies)
         grad_norm = mean_holder_norm(sq_norms, -1)
-        scale = self._scale_gradients(sq_norms, grad_norm)
+        scale = self._scale_gradients(sq_norms, grad_norm, ready, decay)
         alpha = self.optimizer.param_groups[0]["lr"]
         self.optimizer.step()
-        self.scheduler.step()
+        if not self.asynchronous:  # asynchronous runs: the decay is in the gradients
+            self.scheduler.step()
         if self.baseline_loss is not None:  # after the policy loss: b(s_T1) was fixed before it
             fit_baseline(self.baseline_loss, self.baseline_optimizer, batch)
         if self.consensus is not None:
             # NaN/inf is the guard's to report (it names the iteration and the run layer
             # keeps the last checkpoint), so the transform's own check is off here.
-            self.consensus.mix_(self.copies, step=self.iteration, check_finite=False)
+            if self.asynchronous:
+                self.consensus.mix_(
+                    self.copies, step=self.run_iterations, check_finite=False, replications=ready
+                )
+            else:
+                self.consensus.mix_(self.copies, step=self.iteration, check_finite=False)
         self.iteration += 1
         rep = self.copies.batch_size[:-2]
+        if self.asynchronous:
+            self.run_iterations = self.run_iterations + ready
+            alphas = (alpha * decay).to(torch.float32).to(self.device)
+            alpha = float(alphas[ready].mean()) if bool(ready.any()) else alpha
+        else:
+            self.run_iterations = self.run_iterations + 1
+            alphas = torch.full(rep, alpha, device=self.device)
         with torch.no_grad():
             if self.consensus is not None:
                 err = belief_error(self.copies)
@@ -498,14 +589,14 @@ class NetPGTrainer:
         env_steps = self._run_env_steps(batch)
         env_steps = env_steps + self.pending_env_steps.to(env_steps.device)
         self.pending_env_steps = torch.zeros_like(self.pending_env_steps)
-        self._check_growth(grad_norm, alpha)
+        self._check_growth(grad_norm, alpha, ready)
         metrics = TensorDict(
             {
                 "reward": out["reward_estimate"].detach(),
                 "return_estimate": out["return_estimate"].detach(),
                 "grad_norm": grad_norm.detach(),
                 "belief_error": err,
-                "alpha": torch.full(rep, alpha, device=self.device),
+                "alpha": alphas,
                 "env_steps": env_steps,
                 "belief_error_rel": err_rel,
                 "cut_fraction": cut_fraction(
@@ -515,6 +606,9 @@ class NetPGTrainer:
             },
             batch_size=rep,
         )
+        if self.asynchronous:
+            metrics.set("ready", ready)
+            metrics.set("run_iteration", self.run_iterations.clone())
         if self.guard is not None:
             self.guard(self, metrics)
         return metrics
@@ -538,6 +632,8 @@ class NetPGTrainer:
             raise TypeError(
                 f"callback={callback!r} must be a callable callback(iteration, metrics) or None."
             )
+        if self.asynchronous:
+            return self._train_asynchronous(n_iterations, callback, progress)
         it = range(n_iterations)
         if progress:
             from tqdm.auto import tqdm
@@ -552,3 +648,47 @@ class NetPGTrainer:
             if progress:
                 it.set_postfix(reward=f"{m['reward'].mean().item():.3f}")
         return torch.stack(history, 0)
+
+    def _train_asynchronous(self, n_iterations: int, callback, progress: bool) -> TensorDict:
+        """:meth:`train` with a job-queue collector: every run does ``n_iterations`` more.
+
+        Steps until every run has finished ``n_iterations`` more iterations (a run that
+        has them starts no new one; its lanes idle while the others finish). Row ``t``
+        of run ``r`` of the result is that run's ``t``-th iteration of this call, as in
+        the synchronous loop; ``callback(step, metrics)`` sees every trainer step, whose
+        ``ready`` entry says which runs' rows it holds.
+        """
+        rep = self.copies.batch_size[:-2]
+        start = self.run_iterations.clone()
+        target = start + n_iterations
+        history = None
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=n_iterations * math.prod(rep), desc="NetPG", unit="run-it")
+        try:
+            while bool((self.run_iterations < target).any()):
+                self._active = self.run_iterations < target
+                before = self.run_iterations.clone()
+                m = self.step()
+                ready = m["ready"]
+                if history is None:
+                    flat = m.reshape(-1)
+                    history = flat.unsqueeze(0).expand(n_iterations, *flat.batch_size).clone()
+                    history.zero_()
+                if bool(ready.any()):
+                    runs = ready.reshape(-1).nonzero().squeeze(-1)
+                    rows = (before - start).reshape(-1)[runs]
+                    history[rows, runs] = m.reshape(-1)[runs]
+                if callback is not None:
+                    callback(self.iteration, m)
+                if bar is not None:
+                    bar.update(int(ready.sum()))
+                    if bool(ready.any()):
+                        bar.set_postfix(reward=f"{m['reward'][ready].mean().item():.3f}")
+        finally:
+            self._active = None
+            if bar is not None:
+                bar.close()
+        return history.reshape(n_iterations, *rep)

@@ -9,6 +9,7 @@ from typing import Literal
 
 import torch
 
+from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.two_horizon import Estimator, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
 from netpg_torchrl.envs.newsvendor_math import NewsvendorParams, check_device
@@ -31,6 +32,9 @@ __all__ = [
 ]
 
 PolicyKind = Literal["coupled", "independent"]
+CollectorKind = Literal["sync", "queue"]
+#: The collectors of the TorchRL pipeline: one batch of every run, or a job queue.
+COLLECTORS: tuple[str, ...] = ("sync", "queue")
 
 
 #: ``seed * _STRIDE + k`` seeds stream ``k``; torch seeds are 64-bit unsigned.
@@ -112,6 +116,9 @@ def make_newsvendor_netpg(
     initial_inventory: float = 1.0,
     unbiased_scale: bool = True,
     device: torch.device | str = "cpu",
+    collector: CollectorKind = "sync",
+    lanes_per_run: int = 1,
+    ready_fraction: float = 0.25,
 ) -> NetPGTrainer:
     """The TorchRL pipeline for one configuration, ``n_replications`` runs as a batch dim.
 
@@ -127,7 +134,20 @@ def make_newsvendor_netpg(
     initial parameters and beliefs are drawn on the CPU (their generators stay there)
     and then moved, so every device starts from the same parameters for one ``seed``;
     the rollouts then differ between devices (a CUDA generator is another stream).
+
+    ``collector="sync"`` (default) is the paper's loop, one batch of every run per
+    iteration (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`, env batch
+    ``[R, L]``); ``"queue"`` runs the same estimator as a job queue on
+    ``lanes_per_run`` lanes per run (env batch ``[R, lanes_per_run]``), each run at
+    its own pace (:class:`~netpg_torchrl.collectors.JobQueueCollector`, which returns
+    once ``ready_fraction`` of the runs in progress are ready): the same algorithm,
+    other random draws.
     """
+    if collector not in COLLECTORS:
+        raise ValueError(
+            f"collector={collector!r} must be one of {list(COLLECTORS)}: 'sync' (one batch of "
+            "every run per iteration) or 'queue' (a job queue, each run at its own pace)."
+        )
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
     n_replications = check_count(n_replications, "n_replications")
@@ -154,15 +174,27 @@ def make_newsvendor_netpg(
         copies = copies.to(device)
     head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
     actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
+    queue = collector == "queue"
+    lanes = check_count(lanes_per_run, "lanes_per_run") if queue else lanes_for(estimator)
     env = NewsvendorEnv(
         **dataclasses.asdict(game),
-        batch_size=[n_replications, lanes_for(estimator)],
+        batch_size=[n_replications, lanes],
         seed=seed,
         device=device,
     )
-    collector = TwoHorizonCollector(
-        env, actor, gamma=gamma, estimator=estimator, generator=g["horizons"]
-    )
+    if queue:
+        collector = JobQueueCollector(
+            env,
+            actor,
+            gamma=gamma,
+            estimator=estimator,
+            generator=g["horizons"],
+            ready_fraction=ready_fraction,
+        )
+    else:
+        collector = TwoHorizonCollector(
+            env, actor, gamma=gamma, estimator=estimator, generator=g["horizons"]
+        )
     loss = NetPGLoss(actor, estimator=estimator, gamma=gamma, unbiased_scale=unbiased_scale)
     if device.type != "cpu":
         loss.to(device)  # its buffers (the gradient scale); the copies are there already

@@ -626,17 +626,39 @@ class ConsensusTransform(Transform):
         step: int | torch.Tensor | None = None,
         *,
         check_finite: bool | None = None,
+        replications: torch.Tensor | None = None,
     ) -> TensorDictBase:
         """Mix in place under ``no_grad``, copying into the existing tensors.
 
         Leaves keep their identity, so the ``nn.Parameter`` leaves of a
         ``TensorDictParams`` stay the objects an optimizer holds.
+
+        ``replications``: an optional bool mask ``[*R]``; only the replications where it
+        is True are mixed, the others keep their copies exactly (runs that advance at
+        their own pace, :class:`~netpg_torchrl.collectors.JobQueueCollector`; pass their
+        own steps as a ``[*R]`` ``step``).
         """
         self._check_copies(tensordict)
+        rep = tensordict.batch_size[:-2]
+        if replications is not None and (
+            replications.dtype != torch.bool or tuple(replications.shape) != tuple(rep)
+        ):
+            raise ValueError(
+                f"replications must be a bool mask shaped like the runs {tuple(rep)}, got "
+                f"{replications.dtype} {tuple(replications.shape)}."
+            )
         with torch.no_grad():
             selected = self._selected(tensordict)
             self._check_finite(selected, check_finite)
             mixed = consensus_td(selected, self._mixer(selected, step))
+            if replications is not None:
+                keep = replications.view(*rep, 1, 1)
+                mixed = mixed.apply(
+                    lambda new, old: torch.where(
+                        keep.view(*keep.shape, *([1] * (new.ndim - keep.ndim))), new, old
+                    ),
+                    selected,
+                )
             tensordict.update_(mixed)
         return tensordict
 

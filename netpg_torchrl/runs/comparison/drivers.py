@@ -140,7 +140,8 @@ class DropinNetPGDriver:
         self.steps += m["env_steps"].to(torch.float64).reshape(self.n_runs, -1).sum(-1)
 
     def iterations(self) -> list[int]:
-        return [self.trainer.iteration] * self.n_runs
+        # each run's own count (the same for all with the synchronous collector)
+        return [int(t) for t in self.trainer.run_iterations.reshape(-1)]
 
     def evaluate(self) -> list[float]:
         b = self.budget

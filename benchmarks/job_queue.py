@@ -1,0 +1,255 @@
+"""The job-queue collector against the synchronous one (issue 12), side by side in one process.
+
+    python benchmarks/job_queue.py            # ~6-10 minutes on a 2-core CPU
+    python benchmarks/job_queue.py --quick    # ~1 minute (tiny counts; not written)
+
+One torch thread (``torch.set_num_threads(1)``, on purpose: small tensors). For each
+setup it builds the synchronous trainer (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`)
+and the job-queue one (:class:`~netpg_torchrl.collectors.JobQueueCollector`), warms
+both up, then runs them (and TorchRL IPPO on the same env, or the plain synchronous
+reference loop of ``sync_reference.py`` on the paper's setup) in interleaved *blocks*:
+one block is ``R`` run-iterations of a NetPG trainer (one ``step()`` of the
+synchronous trainer; ``step()`` calls of the queue until its runs have done ``R``
+iterations between them) and one PPO iteration, so that the shared machine's load
+hits every contender alike. It prints, with medians over blocks:
+
+1. **lane utilisation**: the lane-steps that ran a job of the estimator over all
+   lane-steps computed (synchronous: ``general_path.py``'s accounting of the used
+   windows; queue: the collector's own ``busy_lane_steps / lane_steps``);
+2. **CPU per used env step** of NetPG against IPPO's CPU per frame (VMAS balance, the
+   PettingZoo newsvendor), and per computed step;
+3. **run-iterations per CPU second** of the newsvendor TorchRL pipeline (R=100, N=5,
+   advantage; both collectors) against the synchronous reference loop.
+
+Output: ``benchmarks/results/job_queue/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
+    if str(p) not in sys.path:
+        sys.path.insert(0, str(p))
+
+from general_path import (  # noqa: E402
+    build_ippo,
+    capture_batches,
+    pz_newsvendor_fn,
+    summarize_use,
+    vmas_balance_fn,
+)
+
+OUT = ROOT / "benchmarks" / "results" / "job_queue" / "results.json"
+
+
+def build(env: str, collector: str, lanes_per_run: int | None = None):
+    """Drop-in NetPG on ``env`` with general_path.py's settings, on either collector."""
+    from netpg_torchrl.trainers import make_dropin_netpg
+
+    extra = {} if collector == "sync" else {"collector": "queue", "lanes_per_run": lanes_per_run}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if env == "balance":
+            return make_dropin_netpg(
+                vmas_balance_fn,
+                n_replications=4,
+                samples_per_run=32,
+                seed=0,
+                verbose=False,
+                **extra,
+            )
+        return make_dropin_netpg(
+            pz_newsvendor_fn,
+            n_replications=2,
+            samples_per_run=8,
+            gamma=0.9,
+            alpha0=0.1,
+            seed=0,
+            verbose=False,
+            **extra,
+        )
+
+
+def newsvendor(collector: str):
+    from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
+
+    return make_newsvendor_netpg(
+        n_replications=100, n_agents=5, estimator="advantage", alpha0=0.1, collector=collector
+    )
+
+
+class Contender:
+    """One trainer and how to run one block of it and count its lane-steps."""
+
+    def __init__(self, name: str, trainer, runs: int):
+        self.name, self.trainer, self.runs = name, trainer, runs
+        self.queue = bool(getattr(trainer, "asynchronous", False))
+        self.batches = None if self.queue else capture_batches(trainer)
+        self.cpu, self.used, self.computed = [], [], []
+
+    def _counts(self):
+        c = self.trainer.collector
+        return c.busy_lane_steps, c.lane_steps
+
+    def block(self) -> None:
+        tr = self.trainer
+        if self.queue:
+            b0, s0 = self._counts()
+            target = tr.run_iterations.sum() + self.runs
+            cpu = time.process_time()
+            while tr.run_iterations.sum() < target:
+                tr.step()
+            self.cpu.append(time.process_time() - cpu)
+            b1, s1 = self._counts()
+            self.used.append(b1 - b0)
+            self.computed.append(s1 - s0)
+        else:
+            n0 = len(self.batches)
+            cpu = time.process_time()
+            tr.step()
+            self.cpu.append(time.process_time() - cpu)
+            use = summarize_use(self.batches[n0:])
+            self.used.append(use["used"])
+            self.computed.append(use["computed"])
+
+    def summary(self) -> dict:
+        per_used = [1e6 * c / u for c, u in zip(self.cpu, self.used)]
+        per_comp = [1e6 * c / n for c, n in zip(self.cpu, self.computed)]
+        return {
+            "blocks": len(self.cpu),
+            "cpu_s_per_block": self.cpu,
+            "run_iterations_per_block": self.runs,
+            "cpu_ms_per_run_iteration": 1e3 * statistics.median(self.cpu) / self.runs,
+            "utilisation": sum(self.used) / sum(self.computed),
+            "cpu_us_per_used_step": statistics.median(per_used),
+            "cpu_us_per_computed_step": statistics.median(per_comp),
+        }
+
+
+class PPOContender:
+    def __init__(self, trainer):
+        self.trainer, self.cpu, self.frames = trainer, [], []
+
+    def block(self) -> None:
+        f0, cpu = self.trainer.frames, time.process_time()
+        self.trainer.step()
+        self.cpu.append(time.process_time() - cpu)
+        self.frames.append(self.trainer.frames - f0)
+
+    def summary(self) -> dict:
+        return {
+            "blocks": len(self.cpu),
+            "cpu_us_per_frame": statistics.median(
+                1e6 * c / f for c, f in zip(self.cpu, self.frames)
+            ),
+        }
+
+
+class SyncReferenceContender:
+    def __init__(self, runs: int):
+        from sync_reference import SyncReference
+
+        self.ref, self.runs, self.cpu = SyncReference(n_replications=runs, n_agents=5), runs, []
+
+    def block(self) -> None:
+        cpu = time.process_time()
+        self.ref.iteration()
+        self.cpu.append(time.process_time() - cpu)
+
+    def summary(self) -> dict:
+        return {
+            "blocks": len(self.cpu),
+            "cpu_ms_per_run_iteration": 1e3 * statistics.median(self.cpu) / self.runs,
+        }
+
+
+def race(contenders: dict, warm: int, blocks: int) -> dict:
+    for c in contenders.values():
+        for _ in range(warm):
+            c.block()
+        if hasattr(c, "cpu"):
+            c.cpu.clear()
+        for attr in ("used", "computed", "frames"):
+            if hasattr(c, attr):
+                getattr(c, attr).clear()
+    for _ in range(blocks):
+        for c in contenders.values():
+            c.block()
+    return {name: c.summary() for name, c in contenders.items()}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    blocks, warm = (2, 1) if args.quick else (8, 2)
+    load0 = os.getloadavg()
+    result: dict = {"quick": args.quick, "torch_threads": 1, "platform": platform.platform()}
+
+    print("== newsvendor TorchRL pipeline (R=100, N=5, advantage) vs the sync reference ==")
+    res = race(
+        {
+            "sync_reference": SyncReferenceContender(100),
+            "pipeline_sync": Contender("sync", newsvendor("sync"), 100),
+            "pipeline_queue": Contender("queue", newsvendor("queue"), 100),
+        },
+        warm,
+        blocks,
+    )
+    ref = res["sync_reference"]["cpu_ms_per_run_iteration"]
+    for k in ("pipeline_sync", "pipeline_queue"):
+        res[k]["speed_vs_sync_reference"] = ref / res[k]["cpu_ms_per_run_iteration"]
+        print(
+            f"  {k:15s} {res[k]['cpu_ms_per_run_iteration']:.3f} ms/run-it "
+            f"({res[k]['speed_vs_sync_reference']:.2f}x the reference's {ref:.3f}), "
+            f"utilisation {res[k]['utilisation']:.1%}"
+        )
+    result["newsvendor"] = res
+
+    for env, lanes in (("balance", (8, 16)), ("pettingzoo", (2,))):
+        print(f"== drop-in on {env}: NetPG sync / queue vs IPPO ==")
+        cont = {"ippo": PPOContender(build_ippo(env))}
+        cont["netpg_sync"] = Contender("sync", build(env, "sync"), 4 if env == "balance" else 2)
+        for s in lanes:
+            cont[f"netpg_queue_S{s}"] = Contender(
+                "queue", build(env, "queue", s), 4 if env == "balance" else 2
+            )
+        res = race(cont, warm, blocks)
+        ippo = res["ippo"]["cpu_us_per_frame"]
+        for k, v in res.items():
+            if k == "ippo":
+                print(f"  ippo            {ippo:.0f} us per frame")
+                continue
+            v["used_step_vs_ippo_frame"] = v["cpu_us_per_used_step"] / ippo
+            print(
+                f"  {k:15s} {v['cpu_us_per_used_step']:.0f} us per used step "
+                f"({v['used_step_vs_ippo_frame']:.2f}x IPPO), {v['cpu_us_per_computed_step']:.0f} "
+                f"per computed, utilisation {v['utilisation']:.1%}"
+            )
+        result[env] = res
+    result["loadavg_before_after"] = [load0, os.getloadavg()]
+    print(f"load average before {load0}, after {os.getloadavg()}")
+    out = args.out or (None if args.quick else OUT)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=1))
+        print(f"wrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,563 @@
+"""The job-queue two-horizon collector: lanes recycled across samples, runs at their own pace.
+
+:class:`~netpg_torchrl.collectors.TwoHorizonCollector` steps every lane of every
+replication until the slowest sample of the batch is done; with geometric horizons
+most lane-steps are then idle (19% were used on the paper's setup, see
+``benchmarks/general_path.py``). This collector computes the same samples of
+Algorithm ``alg_est_PG`` as a queue of *jobs* on a pool of env lanes, as the fused
+engine does (:mod:`netpg_torchrl.fused.queue`):
+
+* a run's iteration is ``M = samples_per_run`` samples; each sample is a *main job*
+  (reset, then ``T1 + T2_0 + 1`` steps: the trajectory to ``s_T1`` and the ``hat Q``
+  window of eq. ``eq_r_info``) and, for the advantage / TD estimators, *value jobs*
+  (``T2_l + 1`` steps from ``s_T1`` / ``s_{T1+1}``, restored with reset-to-state),
+  queued when the main job passes ``T1``;
+* the env has batch ``[*R, S]``: ``S`` lanes per run. A free lane takes its run's
+  next waiting job, value jobs first, so a lane is busy from one job to the next;
+* a run is *ready* when all of its jobs are in. :meth:`collect` returns as soon as a
+  ``ready_fraction`` of the runs in progress is ready, with the key ``"ready"``
+  ``[*R]``; the other runs keep their lanes, jobs and partial sums and go on in the
+  next call. The trainer steps only the ready runs (each run counts its own
+  iterations, :class:`~netpg_torchrl.trainers.NetPGTrainer`), and a ready run starts
+  its next iteration at the next call, with its updated parameters.
+
+**Why the samples are the paper's.** Every job runs under its run's parameters of
+the iteration the job belongs to (a run's parameters change only between its
+iterations, and only after all of its jobs are in), every horizon is drawn when the
+iteration begins, and every sample of the iteration is kept whatever its length: the
+queue changes when and on which lane a job runs, never which samples enter the
+gradient. A value job restored at the saved ``s_T1`` is the value lane of
+:class:`TwoHorizonCollector` run later; for a time-homogeneous Markov env the two are
+equal in distribution, so Lemma ``lem_q_unb`` and Lemma ``lem_unb`` hold as they do
+there (tested against the exact gradient in ``tests/test_job_queue.py``). What is
+*not* the same: the random streams are consumed in another order, so the numbers
+differ from :class:`TwoHorizonCollector`'s draw for draw.
+
+Termination and truncation are treated as in :class:`TwoHorizonCollector` (see
+:mod:`netpg_torchrl.collectors.truncation`): a terminated job ends (terminal states
+absorb with zero reward), a main job that terminates before ``T1`` gives an invalid
+sample (``valid = False``), ``"continue"`` restores a truncated lane to its own state,
+``"extend"`` lifts ``StepCounter`` limits while :meth:`collect` runs, ``"drop"`` marks
+a sample whose job was cut (``cut = True``, ``valid = False``).
+
+Output: as :class:`TwoHorizonCollector` with batch ``[*R]`` (``[*R, M]`` for
+``M > 1``), plus ``"ready"`` ``[*R]``. Rows of runs that are not ready hold stale
+data and ``valid = False`` (a zero gradient). ``env_steps`` (at ``m = 0``) counts every
+lane-step of the run's ``S`` lanes from the start of its iteration to the call that
+returns it, idle ones included; lane-steps of runs that are not in progress (their
+``active`` flag is off) are counted in :attr:`JobQueueCollector.idle_lane_steps`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import step_mdp
+
+from netpg_torchrl.collectors.horizons import sample_geometric
+from netpg_torchrl.collectors.truncation import raised_time_limits
+from netpg_torchrl.collectors.two_horizon import (
+    Estimator,
+    Truncation,
+    TwoHorizonCollector,
+    _as_tuple,
+    _where,
+)
+
+__all__ = ["JobQueueCollector"]
+
+
+class JobQueueCollector(TwoHorizonCollector):
+    """Two-horizon samples (Algorithm ``alg_est_PG``) from a job queue over recycled lanes.
+
+    Args:
+        env: a TorchRL env with batch ``[*R, S]``: ``R`` runs (the policy's
+            replications), ``S >= 1`` lanes per run, any ``S`` (one lane per run keeps
+            every lane busy for ``samples_per_run = 1``; more lanes than a run has jobs
+            at once stay idle). The advantage and TD estimators need reset-to-state, as
+            for :class:`TwoHorizonCollector`.
+        policy: a :class:`~netpg_torchrl.modules.CoupledPolicy` whose replication dims
+            are ``[*R]`` (it acts for the ``S`` lanes of a run with that run's copies).
+        gamma, estimator, generator, group, action_key, reward_key, state_keys,
+            max_steps, postproc, truncation: as :class:`TwoHorizonCollector`
+            (``max_steps`` bounds one job's length).
+        samples_per_run: ``M`` independent samples per run and iteration.
+        ready_fraction: :meth:`collect` returns once at least
+            ``max(1, ceil(ready_fraction * runs in progress))`` runs are ready. Lower
+            values update runs sooner (less idle waiting, more trainer steps); ``1.0``
+            waits for every run, a synchronous batch.
+        start_every: jobs start on free lanes every ``start_every`` steps (and at the
+            start of each call), so that the env's resets (one TorchRL ``reset`` call per
+            kind of start) serve several lanes at once; a free lane waits at most
+            ``start_every - 1`` steps. ``1`` starts every job at once.
+
+    Attributes:
+        asynchronous: ``True``: the trainer steps only the batch's ``"ready"`` runs.
+        busy_lane_steps, lane_steps: lane-steps that ran a job, and all lane-steps
+            computed (their ratio is the lane utilisation).
+        idle_lane_steps: lane-steps of runs that were not in progress.
+    """
+
+    asynchronous = True
+
+    def __init__(
+        self,
+        env: EnvBase,
+        policy: torch.nn.Module,
+        *,
+        gamma: float,
+        estimator: Estimator = "advantage",
+        samples_per_run: int = 1,
+        generator: torch.Generator | None = None,
+        group: str = "agents",
+        action_key: NestedKey | None = None,
+        reward_key: NestedKey | None = None,
+        state_keys: tuple[NestedKey, ...] | None = None,
+        max_steps: int = 1_000_000,
+        postproc=None,
+        truncation: Truncation = "auto",
+        ready_fraction: float = 0.25,
+        start_every: int = 4,
+    ):
+        if (
+            isinstance(samples_per_run, bool)
+            or not isinstance(samples_per_run, numbers.Integral)
+            or samples_per_run < 1
+        ):
+            raise ValueError(
+                f"samples_per_run={samples_per_run!r} must be an int >= 1 (independent "
+                "two-horizon samples per run and iteration)."
+            )
+        if (
+            isinstance(ready_fraction, bool)
+            or not isinstance(ready_fraction, numbers.Real)
+            or not 0 < ready_fraction <= 1
+        ):
+            raise ValueError(
+                f"ready_fraction={ready_fraction!r} must be a real in (0, 1]: the share of the "
+                "runs in progress that must be ready before collect() returns (1.0: all)."
+            )
+        if (
+            isinstance(start_every, bool)
+            or not isinstance(start_every, numbers.Integral)
+            or start_every < 1
+        ):
+            raise ValueError(
+                f"start_every={start_every!r} must be an int >= 1: jobs start every that many "
+                "steps (1: as soon as a lane is free)."
+            )
+        self.samples_per_run = int(samples_per_run)
+        self.ready_fraction = float(ready_fraction)
+        self.start_every = int(start_every)
+        super().__init__(
+            env,
+            policy,
+            gamma=gamma,
+            estimator=estimator,
+            generator=generator,
+            group=group,
+            action_key=action_key,
+            reward_key=reward_key,
+            state_keys=state_keys,
+            max_steps=max_steps,
+            postproc=postproc,
+            truncation=truncation,
+        )
+        dev = env.device
+        rep, s = self.replication_shape, self.lanes
+        self.n_runs = math.prod(rep)
+        m, w = self.samples_per_run, self.windows
+        j = m * w
+        # job id j = m * W + w; value jobs (w > 0) are served before main jobs
+        jid = torch.arange(j, device=dev)
+        self._prio = torch.where(jid % w == 0, j + jid, jid)
+        self._done_keys = [k for k in env.done_keys if _as_tuple(k)[-1] == "done"]
+        self._run_of_lane = torch.arange(self.n_runs, device=dev).view(*rep, 1).expand(*rep, s)
+        self._td: TensorDictBase | None = None
+        self._buffers_ready = False
+
+    # ------------------------------------------------------------------ layout
+    def _check_batch(self, bs: torch.Size, estimator: str) -> None:
+        if len(bs) < 2 or bs[-1] < 1:
+            raise ValueError(
+                f"env.batch_size={tuple(bs)} must be [*runs, lanes_per_run] with at least one "
+                "run dim and one lane dim: build the env with batch_size=[R, S] (S lanes per "
+                "run; S = 1 keeps every lane busy for samples_per_run=1)."
+            )
+
+    def _lane_count(self, bs: torch.Size, estimator: str) -> int:
+        return int(bs[-1])
+
+    # ---------------------------------------------------------------- buffers
+    def _alloc(self) -> None:
+        """The queue's and the samples' buffers; sizes from the env's specs."""
+        rep, dev = self.replication_shape, self.env.device
+        m, w, s = self.samples_per_run, self.windows, self.lanes
+        nb = len(rep) + 1
+        n_agents = self.env.full_action_spec[_as_tuple(self.action_key)].shape[nb]
+        dtype = self.env.full_reward_spec[_as_tuple(self.reward_key)].dtype
+        zl = torch.zeros(*rep, s, dtype=torch.int64, device=dev)
+        self.lane_job = zl - 1  # -1: idle
+        self.lane_k = zl.clone()  # steps the lane has taken in its job
+        self.lane_t1 = zl.clone()  # where the job's return window starts (T1, or 0)
+        self.lane_need = zl.clone()  # steps the job takes
+        self.fresh = torch.ones(*rep, s, dtype=torch.bool, device=dev)
+        self.t1 = torch.zeros(*rep, m, dtype=torch.int64, device=dev)
+        self.t2 = torch.zeros(*rep, m, w, dtype=torch.int64, device=dev)
+        self.pending = torch.zeros(*rep, m * w, dtype=torch.bool, device=dev)
+        self.done_job = torch.ones(*rep, m * w, dtype=torch.bool, device=dev)
+        self.in_progress = torch.zeros(rep, dtype=torch.bool, device=dev)
+        self.valid = torch.ones(*rep, m, dtype=torch.bool, device=dev)
+        self.cut = torch.zeros(*rep, m, dtype=torch.bool, device=dev)
+        self.run_steps = torch.zeros(rep, dtype=torch.int64, device=dev)
+        # reward sums per job (+ one dummy row that absorbs the lanes outside a window)
+        self.acc = torch.zeros(self.n_runs * m * w + 1, n_agents, 1, dtype=dtype, device=dev)
+        self.reward_t1 = torch.zeros(self.n_runs * m, n_agents, 1, dtype=dtype, device=dev)
+        self.saved: TensorDictBase | None = None  # [R' * M] score inputs, after the first act
+        self.saved_state: TensorDictBase | None = None  # [R' * M, W - 1]
+        self._busy = torch.zeros((), dtype=torch.int64, device=dev)
+        self._steps = torch.zeros((), dtype=torch.int64, device=dev)
+        self._idle = torch.zeros((), dtype=torch.int64, device=dev)
+        self._buffers_ready = True
+
+    def _alloc_saved(self, td: TensorDictBase) -> None:
+        """Buffers for ``s_T1``'s score inputs and states, shaped from an acted ``td``."""
+        n = self.n_runs * self.samples_per_run
+        keys = [*self.policy.in_keys, self.action_key]
+        lane = td.select(*keys, strict=False).reshape(-1)[:1]
+        self.saved = lane.expand(n).clone()
+        if self.windows > 1:
+            st = td.select(*self.state_keys).reshape(-1)[:1]
+            self.saved_state = st.unsqueeze(-1).expand(n, self.windows - 1).clone()
+
+    @property
+    def busy_lane_steps(self) -> int:
+        return int(self._busy) if self._buffers_ready else 0
+
+    @property
+    def lane_steps(self) -> int:
+        return int(self._steps) if self._buffers_ready else 0
+
+    @property
+    def idle_lane_steps(self) -> int:
+        return int(self._idle) if self._buffers_ready else 0
+
+    # ----------------------------------------------------------------- queue
+    def _begin(self, runs: torch.Tensor) -> None:
+        """Start a fresh iteration (draw its horizons, queue its main jobs) for ``runs`` ``[*R]``."""
+        n = int(runs.sum())
+        if n == 0:
+            return
+        m, w, g, dev = self.samples_per_run, self.windows, self.generator, self.env.device
+        self.t1[runs] = sample_geometric(self.gamma, (n, m), generator=g, device=dev)
+        self.t2[runs] = sample_geometric(self.gamma**0.5, (n, m, w), generator=g, device=dev)
+        is_main = (torch.arange(m * w, device=dev) % w) == 0
+        self.pending[runs] = is_main
+        self.done_job[runs] = False
+        self.valid[runs] = True
+        self.cut[runs] = False
+        self.run_steps[runs] = 0
+        rep = self.replication_shape
+        self.reward_t1.view(*rep, m, *self.reward_t1.shape[1:])[runs] = 0
+        self.acc[:-1].view(*rep, m * w, *self.acc.shape[1:])[runs] = 0
+        self.in_progress |= runs
+
+    def _assign(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Give free lanes their run's waiting jobs; returns ``(main, value)`` lane masks."""
+        free = self.lane_job < 0
+        none = torch.zeros_like(free)
+        if not (bool(self.pending.any()) and bool(free.any())):
+            return none, none
+        j, w = self.pending.shape[-1], self.windows
+        key = torch.where(self.pending, self._prio, 2 * j)
+        order = key.argsort(-1)  # waiting jobs first, value before main, then by sample
+        rank = free.cumsum(-1) - 1
+        take = free & (rank < self.pending.sum(-1, keepdim=True))
+        job = order.gather(-1, rank.clamp(0, j - 1))
+        taken = torch.zeros_like(self.pending, dtype=torch.int64).scatter_add_(
+            -1, job, take.to(torch.int64)
+        )
+        self.pending &= taken == 0
+        self.lane_job = torch.where(take, job, self.lane_job)
+        sample, window = job // w, job % w
+        t1 = self.t1.gather(-1, sample)
+        t2 = self.t2.flatten(-2).gather(-1, job)
+        is_main = window == 0
+        self.lane_k = torch.where(take, 0, self.lane_k)
+        self.lane_t1 = torch.where(take, torch.where(is_main, t1, 0), self.lane_t1)
+        self.lane_need = torch.where(
+            take, torch.where(is_main, t1 + t2 + 1, t2 + 1), self.lane_need
+        )
+        return take & is_main, take & ~is_main
+
+    # ------------------------------------------------------------ env resets
+    def _fresh_reset(self, td: TensorDictBase, mask: torch.Tensor) -> TensorDictBase:
+        """Reset the lanes in ``mask``, and every lane whose episode ended, to fresh states.
+
+        The lanes to reset are flagged ``done`` and TorchRL's ``maybe_reset`` resets
+        them (a fresh initial state, never a saved one), whatever the env's done keys.
+        """
+        if bool(mask.any()):
+            td = td.clone(False)
+            for key in self._done_keys:
+                flag = td.get(key)
+                td.set(key, flag | mask.view(*mask.shape, *([1] * (flag.ndim - mask.ndim))))
+        done = self._lane_done(td)
+        if not bool(done.any()):
+            return td
+        td = self.env.maybe_reset(td)
+        self.fresh |= done
+        return td
+
+    def _lane_done(self, td: TensorDictBase) -> torch.Tensor:
+        """``[*R, S]``: the lanes whose ``done`` flag (any of the env's) is set."""
+        out = torch.zeros(td.batch_size, dtype=torch.bool, device=td.device)
+        for key in self._done_keys:
+            out |= td.get(key).reshape(*td.batch_size, -1).any(-1)
+        return out
+
+    def _restore(
+        self, td: TensorDictBase, value: torch.Tensor, cont: torch.Tensor
+    ) -> TensorDictBase:
+        """Reset value-job lanes to their saved state and continued lanes to their own."""
+        mask = value | cont
+        if not bool(mask.any()):
+            return td
+        own = td.select(*self.state_keys)
+        state = own
+        if bool(value.any()):
+            w = self.windows
+            job = self.lane_job.clamp_min(0)
+            sample, window = job // w, (job % w - 1).clamp_min(0)
+            row = (self._run_of_lane * self.samples_per_run + sample).reshape(-1)
+            saved = self.saved_state[row, window.reshape(-1)].reshape(td.batch_size)
+            state = _where(value, saved, own)
+        return self._reset_lanes(td, mask, state)
+
+    # --------------------------------------------------------------- collect
+    @torch.no_grad()
+    def collect(self, active: torch.Tensor | None = None) -> TensorDictBase:
+        """Step the job queue until enough runs are ready; returns the batch (see the module).
+
+        Args:
+            active: ``[*R]`` bool, the runs that may *start* a new iteration in this call
+                (default: all). A run that is not active finishes nothing new; if no run
+                is in progress the call returns at once with ``ready`` all False.
+        """
+        rep, dev = self.replication_shape, self.env.device
+        if active is None:
+            active = torch.ones(rep, dtype=torch.bool, device=dev)
+        elif tuple(active.shape) != tuple(rep) or active.dtype != torch.bool:
+            raise ValueError(
+                f"active must be a bool tensor shaped like the runs {tuple(rep)}, got "
+                f"{active.dtype} {tuple(active.shape)}."
+            )
+        if self._td is None:
+            self._td = self.env.reset()
+        if not self._buffers_ready:
+            self._alloc()
+        self._begin(active.to(dev) & ~self.in_progress)
+        with raised_time_limits(self.truncation_plan.counters, self.max_steps + 2):
+            ready = self._run_until_ready()
+        out = self._output(ready)
+        self.in_progress &= ~ready
+        self._maybe_warn(out)
+        return out if self.postproc is None else self.postproc(out)
+
+    def restart(self) -> None:
+        """Drop every job in flight (e.g. after loading other parameters): the next
+        :meth:`collect` starts fresh iterations on freshly reset lanes."""
+        self._td = None
+        self._buffers_ready = False
+
+    def _maybe_warn(self, out: TensorDictBase) -> None:
+        ready = out.get("ready")
+        if bool(ready.any()):
+            super()._maybe_warn(out[ready])
+
+    def _ready(self) -> torch.Tensor:
+        return self.in_progress & self.done_job.all(-1)
+
+    def _run_until_ready(self) -> torch.Tensor:
+        n_prog = int(self.in_progress.sum())
+        if n_prog == 0:
+            return self._ready()
+        target = max(1, math.ceil(self.ready_fraction * n_prog))
+        td = self._td
+        plan, w, nr = self.truncation_plan, self.windows, len(self.replication_shape)
+        log_sg = math.log(self.gamma**0.5)
+        s = self.lanes
+        jobs = self.samples_per_run * w
+        ready = self._ready()
+        step_mdp_ = _step_mdp(self.env, self._step_kwargs)
+        t = 0
+        while int(ready.sum()) < target:
+            if t % self.start_every == 0:
+                main, value = self._assign()
+            else:
+                main = value = torch.zeros_like(self.fresh)
+            t += 1
+            td = self._fresh_reset(td, main & ~self.fresh)
+            self.fresh &= ~value
+            td = self._restore(td, value, torch.zeros_like(value))
+            busy = self.lane_job >= 0
+            k, t1 = self.lane_k, self.lane_t1
+            if bool((k + 1 > self.max_steps).any()):
+                raise RuntimeError(f"a job exceeded max_steps={self.max_steps} steps.")
+            td = self._act(td)
+            if self.saved is None:
+                self._alloc_saved(td)
+            td = self.env.step(td)
+            self.fresh.zero_()
+            r = self._agent_reward(td)  # [*R, S, N, 1]
+            job = self.lane_job.clamp_min(0)
+            window = job % w
+            is_main = window == 0
+            flat_job = self._run_of_lane * jobs + job
+            # the hat Q / hat V windows of eq. eq_r_info: k - T1 = 0 .. T2 (main), k = 0 .. T2
+            off = k - t1
+            in_win = busy & (off >= 0)
+            wt = torch.exp(off.clamp_min(0).to(torch.float64) * log_sg).to(r.dtype)
+            idx = torch.where(in_win, flat_job, self.acc.shape[0] - 1).reshape(-1)
+            contrib = r * (wt * in_win).view(*wt.shape, 1, 1)
+            self.acc.index_add_(0, idx, contrib.reshape(-1, *r.shape[nr + 1 :]))
+            # score inputs, r(s_T1, a_T1), s_T1 and s_{T1+1} of main jobs at T1
+            term, trunc = self._lane_end(td)
+            hit = busy & is_main & (k == t1)
+            if bool(hit.any()):
+                self._record_t1(td, hit, r, term, job)
+            continued = trunc & busy if plan.continue_lanes else torch.zeros_like(trunc)
+            stopped = busy & (term | (trunc & ~continued))
+            k1 = k + 1
+            complete = busy & (k1 >= self.lane_need)
+            end = complete | stopped
+            if bool(end.any()):
+                self._end_jobs(end, complete, term, job, k)
+            self.lane_k = torch.where(busy, k1, k)
+            self.run_steps += self.in_progress * s
+            self._idle += (~self.in_progress).sum() * s
+            self._busy += busy.sum()
+            self._steps += busy.numel()
+            td = step_mdp_(td)
+            if bool(continued.any()):
+                td = self._restore(td, torch.zeros_like(continued), continued)
+            ready = self._ready()
+            if not bool(self.in_progress.any()):
+                break
+        self._td = td
+        return ready
+
+    def _record_t1(self, td, hit, r, term, job) -> None:
+        """Save a main job's ``s_T1``, ``a_T1``, ``r(s_T1, a_T1)`` and queue its value jobs."""
+        w, m = self.windows, self.samples_per_run
+        runs = self._run_of_lane[hit]
+        samples = (job // w)[hit]
+        rows = runs * m + samples
+        _put(self.saved, rows, td, hit)
+        self.reward_t1[rows] = r[hit]
+        if w == 1:
+            return
+        _put(self.saved_state, (rows, 0), td, hit, self.state_keys)
+        pend = self.pending.view(-1, m, w)
+        pend[runs, samples, 1] = True
+        if w > 2:
+            _put(self.saved_state, (rows, 1), td.get("next"), hit, self.state_keys)
+            # s_{T1+1} terminal: hat V(s_{T1+1}) = 0 and the TD job is not run
+            alive = ~term[hit]
+            pend[runs, samples, 2] = alive
+            self.done_job.view(-1, m, w)[runs, samples, 2] = ~alive
+
+    def _end_jobs(self, end, complete, term, job, k) -> None:
+        """Free the lanes in ``end``; mark their jobs done and their samples invalid or cut.
+
+        Written with ``index_fill_`` on flat views, lanes outside ``end`` pointing at a
+        dummy entry: no boolean indexing (it would sync with the host per use).
+        """
+        w, m = self.windows, self.samples_per_run
+        sample_row = self._run_of_lane * m + job // w  # [*R, S]: the lane's sample
+        n_samples = self.n_runs * m
+        # a main job that ended before its T1 step has no s_T1: invalid, no value jobs
+        early = end & (job % w == 0) & (k < self.lane_t1)
+        # a job cut by a truncation it could not continue (not a termination)
+        lost = end & ~complete & ~term
+        drop = early if self.truncation_plan.naive else early | lost
+
+        def fill(flat: torch.Tensor, where: torch.Tensor, index: torch.Tensor, value) -> None:
+            dummy = flat.shape[0] - 1
+            flat.index_fill_(0, torch.where(where, index, dummy).reshape(-1), value)
+
+        done = torch.cat([self.done_job.reshape(-1), self.done_job.new_zeros(1)])
+        fill(done, end, self._run_of_lane * (m * w) + job, True)
+        valid = torch.cat([self.valid.reshape(-1), self.valid.new_zeros(1)])
+        fill(valid, early, sample_row, False)
+        cut = torch.cat([self.cut.reshape(-1), self.cut.new_zeros(1)])
+        fill(cut, lost, sample_row, True)
+        self.done_job = done[:-1].view_as(self.done_job)
+        self.valid = valid[:-1].view_as(self.valid)
+        self.cut = cut[:-1].view_as(self.cut)
+        if bool(drop.any()):
+            # the sample is not used: its value jobs need not run
+            dropped = torch.zeros(n_samples + 1, dtype=torch.bool, device=job.device)
+            fill(dropped, drop, sample_row, True)
+            dropped = dropped[:-1].view(*self.valid.shape, 1).expand(*self.valid.shape, w)
+            dropped = dropped.reshape(self.pending.shape)
+            self.pending &= ~dropped
+            self.done_job |= dropped
+        self.lane_job = torch.where(end, -1, self.lane_job)
+
+    def _output(self, ready: torch.Tensor) -> TensorDictBase:
+        rep, m, w = self.replication_shape, self.samples_per_run, self.windows
+        nr = len(rep)
+        if self.saved is None:  # no step yet (nothing was in progress)
+            self._alloc_saved(self._act(self._td.clone(False)))
+        out = self.saved.reshape(*rep, m).clone()
+        acc = self.acc[:-1].view(*rep, m, w, *self.acc.shape[1:])
+        agents = {
+            "q_value": acc[..., 0, :, :].clone(),
+            "reward_T1": self.reward_t1.view(*rep, m, *self.reward_t1.shape[1:]).clone(),
+        }
+        if w > 1:
+            agents["value"] = acc[..., 1, :, :].clone()
+        if w > 2:
+            agents["next_value"] = acc[..., 2, :, :].clone()
+        for name, value in agents.items():
+            out.set((self.group, name), value)
+        valid = self.valid & ready.unsqueeze(-1)
+        if not self.truncation_plan.naive:
+            valid = valid & ~self.cut
+        out.set("T1", self.t1.clone())
+        out.set("T2", self.t2.clone())
+        out.set("valid", valid)
+        out.set("cut", self.cut & ready.unsqueeze(-1))
+        env_steps = torch.zeros(*rep, m, dtype=torch.int64, device=self.env.device)
+        env_steps[..., 0] = torch.where(ready, self.run_steps, 0)
+        out.set("env_steps", env_steps)
+        out.set("ready", ready.unsqueeze(-1).expand(*rep, m).clone())
+        if m == 1:
+            out = out.squeeze(nr)
+        return out
+
+
+def _put(buffer: TensorDictBase, index, td: TensorDictBase, mask: torch.Tensor, keys=None):
+    """``buffer[index] = td[mask]`` leaf by leaf over ``keys`` (default: the buffer's)."""
+    for key in buffer.keys(True, True) if keys is None else keys:
+        buffer.get(key)[index] = td.get(key)[mask]
+
+
+def _step_mdp(env: EnvBase, kwargs: dict):
+    """TorchRL's ``step_mdp`` for ``env``'s keys, with the key lists computed once.
+
+    ``torchrl.envs.utils._StepMDP`` is what ``EnvBase.step_and_maybe_reset`` uses; it is
+    private, so the public ``step_mdp`` is the fallback.
+    """
+    try:
+        from torchrl.envs.utils import _StepMDP
+
+        return _StepMDP(env, exclude_action=True)
+    except (ImportError, TypeError):  # pragma: no cover - another torchrl
+        return lambda td: step_mdp(td, **kwargs)
