@@ -90,7 +90,11 @@ def make_belief_copies(
 def true_parameters(copies: TensorDictBase) -> TensorDictBase:
     """The diagonal ``theta_j = copies[..., j, j]``, batch ``[*R, N]``."""
     _check_square(copies)
-    return copies.apply(lambda p: _diag(p, copies.batch_dims), batch_size=copies.batch_size[:-1])
+    # a plain TensorDict of diagonal views (``apply`` on a TensorDictParams costs ~5x more)
+    nb = copies.batch_dims
+    return TensorDict(
+        {k: _diag(v, nb) for k, v in copies.items(True, True)}, batch_size=copies.batch_size[:-1]
+    )
 
 
 def _diag(p: torch.Tensor, batch_dims: int) -> torch.Tensor:

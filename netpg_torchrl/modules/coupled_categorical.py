@@ -34,7 +34,10 @@ class CoupledCategoricalHead(nn.Module):
             paper, :class:`MLPFeatures` for any network).
         coupled: ``False`` gives the paper's independent policies.
 
-    The coupling of eq. ``eq_policy`` is :func:`~netpg_torchrl.functional.policy.coupled_logits`
+    :meth:`act` draws each agent's action and returns its log-probability and logits;
+    :meth:`sample` draws the same action alone (the collector's sample-only path);
+    :meth:`holder_log_prob_sum` is what the loss scores. The coupling of eq.
+    ``eq_policy`` is :func:`~netpg_torchrl.functional.policy.coupled_logits`
     (every holder's view) and :func:`~netpg_torchrl.functional.policy.own_coupled_logits`
     (the acting agent's own view).
     """
@@ -131,8 +134,29 @@ class CoupledCategoricalHead(nn.Module):
         ``logits`` ``z^i_i`` (``[*B, N, K]``); ``deterministic`` takes the mode.
         """
         logits = self.acting_logits(obs)
-        action = logits.argmax(-1) if deterministic else sample_categorical(logits, generator)
+        action = _draw(logits, generator, deterministic)
         return {"logits": logits, "action": action, "log_prob": _gather_log_prob(logits, action)}
+
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator | None, deterministic: bool = False
+    ) -> torch.Tensor:
+        """The ``action`` of :meth:`act` alone, ``[*B, N]``: no log-probability computed.
+
+        Computes the acting logits ``z^i_i`` and one draw, the same operations on the
+        same values as :meth:`act`, so for the same ``generator`` state it returns a
+        ``torch.equal`` action and leaves ``generator`` in the same state (one uniform
+        per agent; none with ``deterministic``). What a collector needs when nothing
+        reads the log-probability (:class:`~netpg_torchrl.objectives.NetPGLoss`
+        recomputes its scores from ``s_T1``, ``a_T1``).
+        """
+        return _draw(self.acting_logits(obs), generator, deterministic)
+
+
+def _draw(
+    logits: torch.Tensor, generator: torch.Generator | None, deterministic: bool
+) -> torch.Tensor:
+    # the one place act() and sample() draw: they stay bit-identical by construction
+    return logits.argmax(-1) if deterministic else sample_categorical(logits, generator)
 
 
 def _gather_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -141,7 +165,16 @@ def _gather_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor
 
 
 def sample_categorical(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-    """One draw per row by inverse CDF: a single uniform per sample from ``generator``."""
+    """One draw per row by inverse CDF: a single uniform per sample from ``generator``.
+
+    Returns the number of CDF entries below the uniform ``u``, i.e. the first ``k`` with
+    ``cdf_k >= u`` (capped at ``K - 1`` for a ``u`` above a CDF that sums to just under
+    one). The CDF is that of ``torch.softmax``, kept on purpose: a hand-written softmax
+    (``exp`` of the max-shifted logits over their sum) draws ~2.8x faster on CPU for
+    small ``K`` (``benchmarks/acting_cost.py``, newsvendor logits ``[100, 2, 5, 5]``), but
+    it rounds differently from torch's kernel in a third of the entries and changed 4 of
+    2e7 draws there, after which a seeded run follows another trajectory.
+    """
     probs = torch.softmax(logits, dim=-1)
     u = torch.rand(logits.shape[:-1], generator=generator, device=logits.device, dtype=logits.dtype)
     idx = (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1)

@@ -86,7 +86,8 @@ class CoupledGaussianHead(nn.Module):
     """Gaussian (optionally tanh-squashed) policies of every agent from parameter copies.
 
     Same interface as :class:`~netpg_torchrl.modules.CoupledCategoricalHead`:
-    :meth:`act` for the collector, :meth:`holder_log_prob_sum` for the loss. The
+    :meth:`act` (action, log-density, ``loc``, ``scale``) and :meth:`sample` (the same
+    action alone) for the collector, :meth:`holder_log_prob_sum` for the loss. The
     mean's coupling is :func:`~netpg_torchrl.functional.policy.coupled_logits` /
     :func:`~netpg_torchrl.functional.policy.own_coupled_logits`, per action dim.
 
@@ -290,15 +291,39 @@ class CoupledGaussianHead(nn.Module):
         Gaussian's ``loc`` and ``scale`` (before squashing).
         """
         loc, log_std = self.acting_params(obs)
-        if deterministic:
-            u = loc
-        else:
-            noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
-            u = loc + torch.exp(log_std) * noise
+        scale = torch.exp(log_std)
+        u = self._pre_squash(loc, scale, generator, deterministic)
         if self.bounded:
             action = squash(u, self.low, self.high)
             logp = _normal_log_prob(u, loc, log_std) - tanh_log_det_jacobian(u, self.low, self.high)
             log_prob = logp.sum(-1)
         else:
             action, log_prob = u, _normal_log_prob(u, loc, log_std).sum(-1)
-        return {"action": action, "log_prob": log_prob, "loc": loc, "scale": torch.exp(log_std)}
+        return {"action": action, "log_prob": log_prob, "loc": loc, "scale": scale}
+
+    def sample(
+        self, obs: torch.Tensor, generator: torch.Generator | None, deterministic: bool = False
+    ) -> torch.Tensor:
+        """The ``action`` of :meth:`act` alone, ``[*B, N, A]``: no log-density computed.
+
+        ``loc``, ``scale`` of the acting view, one normal draw per agent and dim (none
+        with ``deterministic``) and the squash of bounded heads: the same operations on
+        the same values as :meth:`act`, so for the same ``generator`` state the action is
+        ``torch.equal`` to :meth:`act`'s and ``generator`` ends in the same state.
+        """
+        loc, log_std = self.acting_params(obs)
+        u = self._pre_squash(loc, torch.exp(log_std), generator, deterministic)
+        return squash(u, self.low, self.high) if self.bounded else u
+
+    @staticmethod
+    def _pre_squash(
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        generator: torch.Generator | None,
+        deterministic: bool,
+    ) -> torch.Tensor:
+        # the one place act() and sample() draw: they stay bit-identical by construction
+        if deterministic:
+            return loc
+        noise = torch.randn(loc.shape, generator=generator, device=loc.device, dtype=loc.dtype)
+        return loc + scale * noise

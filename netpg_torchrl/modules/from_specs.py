@@ -307,6 +307,10 @@ class EncodedActionHead(nn.Module):
         out["action"] = self.encode(out["action"])
         return out
 
+    def sample(self, obs, generator, deterministic: bool = False) -> torch.Tensor:
+        """The head's sample-only action, encoded (the same draw as :meth:`act`)."""
+        return self.encode(self.head.sample(obs, generator, deterministic))
+
     def holder_log_prob_sum(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         return self.head.holder_log_prob_sum(obs, self.decode(action))
 

@@ -39,12 +39,30 @@ class CoupledPolicy(TensorDictModuleBase):
 
     ``out_keys`` lists exactly what :meth:`forward` writes: the action, its log-prob
     and the head's ``extra_outputs`` (``logits`` for categorical heads, ``loc`` and
-    ``scale`` for Gaussian ones), each under ``(group, name)``.
+    ``scale`` for Gaussian ones), each under ``(group, name)``; with
+    ``return_log_prob=False`` only the action.
+
+    **Sample-only acting.** ``return_log_prob=False`` (TorchRL's name, as on
+    ``ProbabilisticActor``; also settable on a built policy,
+    ``policy.return_log_prob = False``) makes :meth:`forward` compute only what the
+    draw needs (the acting view ``z^i_i`` or ``(mu^i_i, sigma^i_i)`` and one draw, plus
+    the squash of bounded Gaussian heads) and write only ``action_key``.
+    :meth:`sample` does the same whatever the flag: what a collector calls when nothing
+    reads the log-prob (:class:`~netpg_torchrl.objectives.NetPGLoss` recomputes every
+    score it needs from ``s_T1``, ``a_T1``). Unlike ``ProbabilisticActor``, the flag
+    also drops the distribution parameters (``logits`` / ``loc`` / ``scale``); read
+    them with :meth:`action_distribution`. Both paths run the same operations on the
+    same values up to the draw, so for one ``generator`` state they write
+    ``torch.equal`` actions and leave ``generator`` in the same state (tested for
+    categorical and Gaussian, coupled and independent heads, and through a whole
+    two-horizon collection). Heads without a ``sample`` method (e.g.
+    ``from_specs.EncodedActionHead``) fall back to ``head.act(...)["action"]``: the
+    same action and keys, without the saving.
 
     Sampling uses only ``generator`` (one uniform / normal per agent and step);
-    under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it takes the mode.
-    :meth:`action_distribution` reads each agent's distribution (the played or the
-    true-parameter policy) without drawing from it.
+    under ``set_exploration_type(ExplorationType.DETERMINISTIC)`` it takes the mode
+    (both paths). :meth:`action_distribution` reads each agent's distribution (the
+    played or the true-parameter policy) without drawing from it.
 
     Args:
         head: a :class:`CoupledCategoricalHead` or :class:`CoupledGaussianHead`.
@@ -53,6 +71,9 @@ class CoupledPolicy(TensorDictModuleBase):
         action_key: where the joint action is written.
         group: the agent group of the extra outputs' keys.
         generator: the policy's random stream.
+        return_log_prob: ``True`` (default): write the action, its log-prob and the
+            head's distribution parameters; ``False``: the action only (sample-only
+            acting, see above).
     """
 
     def __init__(
@@ -63,6 +84,7 @@ class CoupledPolicy(TensorDictModuleBase):
         action_key: NestedKey = ("agents", "action"),
         group: str = "agents",
         generator: torch.Generator | None = None,
+        return_log_prob: bool = True,
     ):
         super().__init__()
         self.head = head
@@ -73,7 +95,23 @@ class CoupledPolicy(TensorDictModuleBase):
         self.log_prob_key = _sibling(action_key, "action_log_prob")
         self.extra_keys = {name: (group, name) for name in getattr(head, "extra_outputs", ())}
         self.in_keys = [observation_key]
-        self.out_keys = [action_key, self.log_prob_key, *self.extra_keys.values()]
+        self.return_log_prob = return_log_prob  # sets out_keys
+
+    @property
+    def return_log_prob(self) -> bool:
+        """Whether :meth:`forward` writes the log-prob and distribution parameters (see the class)."""
+        return self._return_log_prob
+
+    @return_log_prob.setter
+    def return_log_prob(self, value: bool) -> None:
+        if not isinstance(value, bool):
+            raise TypeError(
+                f"return_log_prob={value!r} must be a bool: True writes the action, its log-prob "
+                "and the distribution parameters; False writes only the action (sample-only)."
+            )
+        self._return_log_prob = value
+        extra = [self.log_prob_key, *self.extra_keys.values()] if value else []
+        self.out_keys = [self.action_key, *extra]
 
     @property
     def copies(self) -> TensorDictBase:
@@ -194,9 +232,10 @@ class CoupledPolicy(TensorDictModuleBase):
         return head
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not self._return_log_prob:
+            return self.sample(tensordict)
         obs = self._observation(tensordict)
-        deterministic = exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
-        out = self.head.act(obs, self.generator, deterministic)
+        out = self.head.act(obs, self.generator, _deterministic())
         tensordict.set(self.action_key, out.pop("action"))
         tensordict.set(self.log_prob_key, out.pop("log_prob"))
         for name, value in out.items():
@@ -210,11 +249,35 @@ class CoupledPolicy(TensorDictModuleBase):
             tensordict.set(key, value)
         return tensordict
 
+    def sample(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes only ``action_key``: the action :meth:`forward` would draw, nothing else.
+
+        The sample-only path whatever :attr:`return_log_prob` says: the head's
+        ``sample`` (acting view and one draw from ``generator``; the mode under
+        ``set_exploration_type(ExplorationType.DETERMINISTIC)``). For the same
+        ``generator`` state the action is ``torch.equal`` to :meth:`forward`'s with
+        ``return_log_prob=True`` and ``generator`` advances identically. Returns
+        ``tensordict``, updated in place.
+        """
+        obs = self._observation(tensordict)
+        deterministic = _deterministic()
+        draw = getattr(self.head, "sample", None)
+        if callable(draw):
+            action = draw(obs, self.generator, deterministic)
+        else:  # a head without a sample-only path: same draw, log-prob computed and dropped
+            action = self.head.act(obs, self.generator, deterministic)["action"]
+        tensordict.set(self.action_key, action)
+        return tensordict
+
     def holder_log_prob_sum(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``sum_n log pi_n(a_n | s)`` under each holder's copies: ``[*B, N_holder]``."""
         return self.head.holder_log_prob_sum(
             self._observation(tensordict), tensordict.get(self.action_key)
         )
+
+
+def _deterministic() -> bool:
+    return exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE)
 
 
 def _sibling(key: NestedKey, name: str) -> NestedKey:
