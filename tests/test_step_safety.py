@@ -170,6 +170,17 @@ def test_growth_warning_stays_quiet_on_stable_settings(kw):
     assert _growth_warnings(8, seed=0, **kw) == []
 
 
+@pytest.mark.parametrize("alpha0, fires", [(10.0, True), (0.01, False)])
+def test_growth_warning_with_runs_at_their_own_pace(alpha0, fires):
+    # the job queue: runs finish iterations at different trainer steps; the series is
+    # aligned by each run's own iterations, so a diverging step still shows (and a
+    # stable one does not read as growth because other runs are ready at each step)
+    caught = _growth_warnings(
+        4, step_rule="plain", alpha0=alpha0, seed=0, collector="queue", samples_per_run=4
+    )
+    assert len(caught) == int(fires)
+
+
 def test_growth_warning_can_be_turned_off():
     assert _growth_warnings(3, step_rule="plain", alpha0=10.0, growth_warning=None, seed=0) == []
 

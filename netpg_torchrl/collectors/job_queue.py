@@ -71,6 +71,9 @@ from netpg_torchrl.collectors.two_horizon import (
 
 __all__ = ["JobQueueCollector"]
 
+#: step index of an idle lane's window start, record step and job end: never reached
+_NEVER = 2**62
+
 
 class JobQueueCollector(TwoHorizonCollector):
     """Two-horizon samples (Algorithm ``alg_est_PG``) from a job queue over recycled lanes.
@@ -204,8 +207,13 @@ class JobQueueCollector(TwoHorizonCollector):
         zl = torch.zeros(*rep, s, dtype=torch.int64, device=dev)
         self.lane_job = zl - 1  # -1: idle
         self.lane_k = zl.clone()  # steps the lane has taken in its job
-        self.lane_t1 = zl.clone()  # where the job's return window starts (T1, or 0)
-        self.lane_need = zl.clone()  # steps the job takes
+        # where the job's return window starts (T1, or 0), the step at which a main job
+        # records s_T1 (T1), the steps the job takes; _NEVER on idle lanes
+        self.lane_t1 = zl + _NEVER
+        self.lane_rec = zl + _NEVER
+        self.lane_need = zl + _NEVER
+        self.lane_acc = zl + self.n_runs * m * w  # the lane's row of acc (the dummy when idle)
+        self._pow = torch.ones(1, dtype=dtype, device=dev)  # gamma^(k/2), k < len - 1; then 0
         self.fresh = torch.ones(*rep, s, dtype=torch.bool, device=dev)
         self.t1 = torch.zeros(*rep, m, dtype=torch.int64, device=dev)
         self.t2 = torch.zeros(*rep, m, w, dtype=torch.int64, device=dev)
@@ -288,11 +296,21 @@ class JobQueueCollector(TwoHorizonCollector):
         t1 = self.t1.gather(-1, sample)
         t2 = self.t2.flatten(-2).gather(-1, job)
         is_main = window == 0
+        need = torch.where(is_main, t1 + t2 + 1, t2 + 1)
+        if bool((take & (need > self.max_steps)).any()):
+            raise RuntimeError(
+                f"a job of {int(need[take].max())} steps exceeds max_steps={self.max_steps}."
+            )
         self.lane_k = torch.where(take, 0, self.lane_k)
         self.lane_t1 = torch.where(take, torch.where(is_main, t1, 0), self.lane_t1)
-        self.lane_need = torch.where(
-            take, torch.where(is_main, t1 + t2 + 1, t2 + 1), self.lane_need
-        )
+        self.lane_rec = torch.where(take, torch.where(is_main, t1, _NEVER), self.lane_rec)
+        self.lane_need = torch.where(take, need, self.lane_need)
+        self.lane_acc = torch.where(take, self._run_of_lane * j + job, self.lane_acc)
+        longest = int(need[take].max()) if bool(take.any()) else 0
+        if longest >= self._pow.shape[0]:  # the window weights gamma^(k/2), then a 0
+            k = torch.arange(2 * longest + 1, dtype=torch.float64, device=need.device)
+            pw = torch.exp(k * math.log(self.gamma**0.5)).to(self._pow.dtype)
+            self._pow = torch.cat([pw, pw.new_zeros(1)])
         return take & is_main, take & ~is_main
 
     # ------------------------------------------------------------ env resets
@@ -389,66 +407,60 @@ class JobQueueCollector(TwoHorizonCollector):
             return self._ready()
         target = max(1, math.ceil(self.ready_fraction * n_prog))
         td = self._td
-        plan, w, nr = self.truncation_plan, self.windows, len(self.replication_shape)
-        log_sg = math.log(self.gamma**0.5)
-        s = self.lanes
-        jobs = self.samples_per_run * w
-        ready = self._ready()
+        plan, nr = self.truncation_plan, len(self.replication_shape)
+        dummy = self.acc.shape[0] - 1
         step_mdp_ = _step_mdp(self.env, self._step_kwargs)
-        t = 0
-        while int(ready.sum()) < target:
+        none = torch.zeros_like(self.fresh)
+        ready = self._ready()
+        n_ready, t = int(ready.sum()), 0
+        while n_ready < target:
+            main = value = none
             if t % self.start_every == 0:
                 main, value = self._assign()
-            else:
-                main = value = torch.zeros_like(self.fresh)
+                td = self._fresh_reset(td, main & ~self.fresh)
+                self.fresh &= ~value
+                td = self._restore(td, value, none)
             t += 1
-            td = self._fresh_reset(td, main & ~self.fresh)
-            self.fresh &= ~value
-            td = self._restore(td, value, torch.zeros_like(value))
             busy = self.lane_job >= 0
-            k, t1 = self.lane_k, self.lane_t1
-            if bool((k + 1 > self.max_steps).any()):
-                raise RuntimeError(f"a job exceeded max_steps={self.max_steps} steps.")
+            k = self.lane_k
             td = self._act(td)
             if self.saved is None:
                 self._alloc_saved(td)
             td = self.env.step(td)
             self.fresh.zero_()
             r = self._agent_reward(td)  # [*R, S, N, 1]
-            job = self.lane_job.clamp_min(0)
-            window = job % w
-            is_main = window == 0
-            flat_job = self._run_of_lane * jobs + job
             # the hat Q / hat V windows of eq. eq_r_info: k - T1 = 0 .. T2 (main), k = 0 .. T2
-            off = k - t1
-            in_win = busy & (off >= 0)
-            wt = torch.exp(off.clamp_min(0).to(torch.float64) * log_sg).to(r.dtype)
-            idx = torch.where(in_win, flat_job, self.acc.shape[0] - 1).reshape(-1)
-            contrib = r * (wt * in_win).view(*wt.shape, 1, 1)
+            # (idle lanes: T1 = _NEVER, never in a window)
+            off = k - self.lane_t1
+            in_win = off >= 0
+            last = self._pow.shape[0] - 1
+            wt = self._pow[torch.where(in_win, off, last).clamp_max(last)]  # 0 outside
+            idx = torch.where(in_win, self.lane_acc, dummy).reshape(-1)
+            contrib = r * wt.view(*wt.shape, 1, 1)
             self.acc.index_add_(0, idx, contrib.reshape(-1, *r.shape[nr + 1 :]))
-            # score inputs, r(s_T1, a_T1), s_T1 and s_{T1+1} of main jobs at T1
             term, trunc = self._lane_end(td)
-            hit = busy & is_main & (k == t1)
+            # score inputs, r(s_T1, a_T1), s_T1 and s_{T1+1} of main jobs at T1
+            hit = k == self.lane_rec
             if bool(hit.any()):
-                self._record_t1(td, hit, r, term, job)
-            continued = trunc & busy if plan.continue_lanes else torch.zeros_like(trunc)
-            stopped = busy & (term | (trunc & ~continued))
+                self._record_t1(td, hit, r, term, self.lane_job.clamp_min(0))
+            continued = trunc & busy if plan.continue_lanes else none
             k1 = k + 1
-            complete = busy & (k1 >= self.lane_need)
-            end = complete | stopped
+            complete = k1 >= self.lane_need
+            end = complete | (busy & (term | (trunc & ~continued)))
             if bool(end.any()):
-                self._end_jobs(end, complete, term, job, k)
-            self.lane_k = torch.where(busy, k1, k)
-            self.run_steps += self.in_progress * s
-            self._idle += (~self.in_progress).sum() * s
+                self._end_jobs(end, complete, term, self.lane_job.clamp_min(0), k)
+                ready = self._ready()
+                n_ready = int(ready.sum())
+            self.lane_k = k1
             self._busy += busy.sum()
-            self._steps += busy.numel()
             td = step_mdp_(td)
             if bool(continued.any()):
-                td = self._restore(td, torch.zeros_like(continued), continued)
-            ready = self._ready()
-            if not bool(self.in_progress.any()):
-                break
+                td = self._restore(td, none, continued)
+        # every lane of a run in progress counts, working or not; the others are idle
+        s = self.lanes
+        self.run_steps += self.in_progress * (s * t)
+        self._idle += (~self.in_progress).sum() * (s * t)
+        self._steps += self.fresh.numel() * t
         self._td = td
         return ready
 
@@ -509,6 +521,9 @@ class JobQueueCollector(TwoHorizonCollector):
             self.pending &= ~dropped
             self.done_job |= dropped
         self.lane_job = torch.where(end, -1, self.lane_job)
+        for name in ("lane_t1", "lane_rec", "lane_need"):
+            setattr(self, name, torch.where(end, _NEVER, getattr(self, name)))
+        self.lane_acc = torch.where(end, self.acc.shape[0] - 1, self.lane_acc)
 
     def _output(self, ready: torch.Tensor) -> TensorDictBase:
         rep, m, w = self.replication_shape, self.samples_per_run, self.windows

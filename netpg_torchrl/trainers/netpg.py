@@ -457,7 +457,8 @@ class NetPGTrainer:
 
         Each run keeps its last ``growth_window`` non-zero norms (newest first); entry
         ``k`` of the series is the mean over runs of their ``k``-th last norm, over the
-        runs that have the whole window (``None`` while no run has two). Pooling by
+        runs that have ``lags`` of them, ``lags`` the longest window at least half of the
+        runs have (``None`` until half of the runs have two). Pooling by
         lag, not by trainer step, keeps a step whose ready runs happen to have larger
         gradients from reading as growth.
         """
@@ -473,7 +474,7 @@ class NetPGTrainer:
         if not bool(take.any()):
             return None
         count = self._run_grad_count.clamp(max=self.growth_window)
-        lags = int(count.max())
+        lags = int(count.median())  # a window at least half of the runs have
         if lags < 2:
             return None
         runs = count >= lags
