@@ -107,10 +107,11 @@ def pz_newsvendor_fn(*, n_envs: int, seed: int):
 
 
 def pz_batched_fn(*, n_envs: int, seed: int):
-    """The PettingZoo newsvendor stacked ``n_envs`` times (the drop-in builder's SerialEnv)."""
+    """The PettingZoo newsvendor ``n_envs`` times, batched as the drop-in builder does
+    (``batched="auto"``: one ``PettingZooBatchedEnv``), so that IPPO and NetPG step it alike."""
     from netpg_torchrl.envs.batching import make_batched_env
 
-    return make_batched_env(pz_newsvendor_fn, (n_envs,), seed=seed)
+    return make_batched_env(pz_newsvendor_fn, (n_envs,), seed=seed, batched="auto")
 
 
 def build_dropin(env: str, quick: bool):

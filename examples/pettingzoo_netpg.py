@@ -1,8 +1,23 @@
 """Networked policy gradient play on PettingZoo parallel envs through TorchRL's wrapper.
 
-Two envs, both wrapped by ``torchrl.envs.PettingZooWrapper`` (batch ``[]``, agent
-group ``"agent"`` for the ``agent_0..`` names) and stacked ``R * M`` times in a
-``SerialEnv`` by the drop-in builder:
+Two envs, both returned by the factory as a ``torchrl.envs.PettingZooWrapper`` (batch
+``[]``, agent group ``"agent"`` for the ``agent_0..`` names; the subclass
+:class:`~netpg_torchrl.envs.FastPettingZooWrapper`, the same outputs without two
+per-step costs of TorchRL's) and batched ``R * M`` times by the drop-in builder, as
+``--batched`` says:
+
+* ``adapter`` (default): the raw games are taken out of the wrappers and stepped by
+  one :class:`~netpg_torchrl.envs.PettingZooBatchedEnv` (one numpy stack per step).
+  Chosen because it is exact and the fastest: it gives the ``serial`` route's
+  trajectories (tested on both envs below) and the same first ``trainer.step()``
+  metrics, bit for bit, and ``benchmarks/pettingzoo_route.py`` measured it at about
+  7x ``serial``'s env steps/s (B = 8 and 32) and about 5x less CPU per env step in a
+  drop-in ``trainer.step()`` (R = 2 x M = 8), on a loaded 2-core machine;
+* ``serial``: ``PettingZooWrapper`` in a ``SerialEnv`` (TorchRL's own route);
+* ``parallel``: in a ``ParallelEnv`` (one process per sub-env; on 2 cores it is the
+  slowest, and 8 workers took about a minute to start).
+
+The envs:
 
 * ``newsvendor``: the paper's game as a PettingZoo env
   (:class:`~netpg_torchrl.envs.NewsvendorParallelEnv`, identical rewards,
@@ -17,8 +32,9 @@ estimator and prints why. The uniform random policy, the initial policies and th
 trained ones are evaluated with the same Monte Carlo budget (same env factory,
 horizon, episodes, seed) and the discounted team returns are printed.
 
-    python examples/pettingzoo_netpg.py                      # newsvendor, 7.6 min measured on 2 loaded cores
-    python examples/pettingzoo_netpg.py --env simple_spread  # ~4-5 min at the former 15-step training limit
+    python examples/pettingzoo_netpg.py                      # newsvendor: 80 s measured, loaded (7.6 min in a SerialEnv)
+    python examples/pettingzoo_netpg.py --env simple_spread  # 156 s measured, loaded (~4-5 min in a SerialEnv)
+    python examples/pettingzoo_netpg.py --batched serial     # TorchRL's SerialEnv route: the same numbers, slower
 
 Measured (one seed, 4 runs): the newsvendor's trained policies beat the random one
 (-0.526 +- 0.026 against -0.956 +- 0.023, trained without a time limit);
@@ -35,9 +51,8 @@ import time
 import warnings
 
 import torch
-from torchrl.envs import PettingZooWrapper
 
-from netpg_torchrl.envs import NewsvendorParallelEnv
+from netpg_torchrl.envs import FastPettingZooWrapper, NewsvendorParallelEnv
 from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.trainers import make_dropin_netpg
 
@@ -56,7 +71,7 @@ DEFAULTS = {
 
 
 def make_env_fn(name: str, n_agents: int, horizon: int | None):
-    def env_fn(*, n_envs: int, seed: int) -> PettingZooWrapper:
+    def env_fn(*, n_envs: int, seed: int) -> FastPettingZooWrapper:
         if name == "newsvendor":
             pz = NewsvendorParallelEnv(n_agents=n_agents, max_steps=horizon)
         else:
@@ -65,7 +80,7 @@ def make_env_fn(name: str, n_agents: int, horizon: int | None):
             pz = simple_spread_v4.parallel_env(N=n_agents, max_cycles=horizon, local_ratio=0.5)
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
-            return PettingZooWrapper(pz, seed=seed)
+            return FastPettingZooWrapper(pz, seed=seed)
 
     return env_fn
 
@@ -87,6 +102,7 @@ def run(name: str, args) -> None:
         alpha0=alpha0,
         step_rule=args.step_rule,
         seed=args.seed,
+        batched=args.batched,
     )
 
     def evaluate(policy):
@@ -98,6 +114,7 @@ def run(name: str, args) -> None:
             horizon=horizon,
             gamma=gamma,
             seed=10_000 + args.seed,
+            batched=args.batched,
         )
 
     random_value, initial = evaluate(None), evaluate(trainer.policy)
@@ -176,6 +193,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--gamma", type=float, default=None, help=f"discount factor ({_per_env('gamma')})"
     )
     p.add_argument("--eval-episodes", type=int, default=16, help="episodes per run for evaluation")
+    p.add_argument(
+        "--batched",
+        choices=("serial", "parallel", "adapter"),
+        default="adapter",
+        help="how the R x M unbatched envs are batched for training and evaluation: one "
+        "PettingZooBatchedEnv over the raw games ('adapter': exact, fastest), TorchRL's "
+        "SerialEnv or ParallelEnv of PettingZooWrappers",
+    )
     p.add_argument(
         "--seed", type=int, default=0, help="seed of training; evaluation uses seed + 10000"
     )

@@ -195,7 +195,7 @@ CASES = [
     ("dropin env_fn without kwargs", lambda: _dropin(lambda: FiniteMarkovPotentialGame()), TypeError, r"env_fn <lambda>\(\) must accept the keyword arguments n_envs= \(or batch_size=\) and seed="),
     ("dropin env_fn without seed", lambda: _dropin(lambda n_envs: None), TypeError, r"<lambda>\(n_envs\) must accept .* seed="),
     ("dropin env_fn an env", lambda: _dropin(FiniteMarkovPotentialGame()), TypeError, "env_fn must be a callable .* not an env it built"),
-    ("dropin batched='threads'", lambda: _dropin(batched="threads"), ValueError, r"batched='threads' must be one of \['serial', 'parallel'\]"),
+    ("dropin batched='threads'", lambda: _dropin(batched="threads"), ValueError, r"batched='threads' must be one of \['serial', 'parallel', 'adapter', 'auto'\]"),
     ("dropin seed=-1", lambda: _dropin(seed=-1), ValueError, r"seed=-1 must lie in \[0, "),
     ("dropin n_replications=2.0", lambda: make_dropin_netpg(_finite_fn, n_replications=2.0), ValueError, "n_replications=2.0 must be an int"),
     ("dropin samples_per_run=0", lambda: _dropin(samples_per_run=0), ValueError, "samples_per_run=0 must be >= 1"),

@@ -11,7 +11,11 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import PettingZooWrapper, SerialEnv, TransformedEnv, VmasEnv
 
 from netpg_torchrl.collectors import TwoHorizonCollector, lanes_for
-from netpg_torchrl.envs import FiniteMarkovPotentialGame, NewsvendorParallelEnv
+from netpg_torchrl.envs import (
+    FiniteMarkovPotentialGame,
+    NewsvendorParallelEnv,
+    PettingZooBatchedEnv,
+)
 from netpg_torchrl.envs.batching import ReshapeBatch, make_batched_env
 from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.modules import make_coupled_policy
@@ -48,7 +52,8 @@ def test_short_netpg_run_on_a_pettingzoo_env(capsys):
     printed = capsys.readouterr().out
     assert "estimator='learned_baseline'" in printed and "cannot be reset" in printed
     env = trainer.collector.env
-    assert isinstance(env, TransformedEnv) and isinstance(env.base_env, SerialEnv)
+    # batched="auto": PettingZoo games are stepped by one PettingZooBatchedEnv
+    assert isinstance(env, PettingZooBatchedEnv)
     assert env.batch_size == (2, 1)
     assert trainer.policy.action_key == ("agent", "action")
     assert isinstance(trainer.baseline, LearnedBaseline)
@@ -68,6 +73,16 @@ def test_short_netpg_run_on_a_pettingzoo_env(capsys):
     assert value.per_run.shape == rand.per_run.shape == (2,)
     assert value.pooled.n_episodes == 4
     trainer.collector.shutdown()
+
+
+def test_pettingzoo_env_in_a_serial_env_on_request():
+    trainer = make_dropin_netpg(
+        _newsvendor_fn, n_replications=2, batched="serial", verbose=False,
+        policy_kwargs={"num_cells": (8,)}, baseline_kwargs={"num_cells": (8,)},
+    )  # fmt: skip
+    env = trainer.collector.env
+    assert isinstance(env, TransformedEnv) and isinstance(env.base_env, SerialEnv)
+    assert env.batch_size == (2, 1)
 
 
 def test_terminating_pettingzoo_env_is_reset_and_invalid_samples_flagged():

@@ -24,8 +24,11 @@ __all__ = [
 #: An env factory ``env_fn(n_envs=..., seed=...)`` (or ``env_fn(batch_size=..., seed=...)``).
 EnvFn = Callable[..., EnvBase]
 
-#: How :func:`make_batched_env` stacks an unbatched env.
-BATCHED_MODES = ("serial", "parallel")
+#: How :func:`make_batched_env` stacks an unbatched env: ``SerialEnv``, ``ParallelEnv``, or
+#: (PettingZoo ``ParallelEnv`` games only) one :class:`~netpg_torchrl.envs.PettingZooBatchedEnv`.
+BATCHED_MODES = ("serial", "parallel", "adapter", "auto")
+
+BatchedMode = Literal["serial", "parallel", "adapter", "auto"]
 
 
 def check_batch_size(
@@ -86,7 +89,9 @@ def _check_batched(batched: str) -> None:
     if batched not in BATCHED_MODES:
         raise ValueError(
             f"batched={batched!r} must be one of {list(BATCHED_MODES)}: 'serial' stacks an "
-            "unbatched env in a SerialEnv (the default), 'parallel' in a ParallelEnv."
+            "unbatched env in a SerialEnv (the default), 'parallel' in a ParallelEnv, 'adapter' "
+            "(PettingZoo ParallelEnv games) steps the raw games in one PettingZooBatchedEnv, "
+            "'auto' is 'adapter' for PettingZoo games and 'serial' otherwise."
         )
 
 
@@ -124,7 +129,17 @@ class _Reshape:
         return f"reshape{self.shape}"
 
 
-def _call_factory(env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int) -> EnvBase:
+def _is_pettingzoo_game(env) -> bool:
+    try:
+        from pettingzoo import ParallelEnv
+    except ImportError:  # pragma: no cover - pettingzoo is a dependency
+        return False
+    return isinstance(env, ParallelEnv)
+
+
+def _call_factory(
+    env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int, *, allow_game: bool = False
+) -> EnvBase:
     try:
         params = inspect.signature(env_fn).parameters
     except (TypeError, ValueError):
@@ -133,6 +148,15 @@ def _call_factory(env_fn: EnvFn, batch_shape: tuple[int, ...], seed: int) -> Env
         env = env_fn(batch_size=batch_shape, seed=seed)
     else:
         env = env_fn(n_envs=math.prod(batch_shape), seed=seed)
+    if allow_game and _is_pettingzoo_game(env):
+        return env
+    if _is_pettingzoo_game(env):
+        name = getattr(env_fn, "__name__", type(env_fn).__name__)
+        raise TypeError(
+            f"env_fn {name} returned the PettingZoo game {type(env).__name__} itself: pass "
+            "batched='adapter' (which steps raw ParallelEnv games), or return "
+            "PettingZooWrapper(game, seed=seed) from env_fn."
+        )
     if not isinstance(env, EnvBase):
         name = getattr(env_fn, "__name__", type(env_fn).__name__)
         raise TypeError(
@@ -148,20 +172,45 @@ def make_batched_env(
     batch_shape: tuple[int, ...],
     *,
     seed: int = 0,
-    batched: Literal["serial", "parallel"] = "serial",
+    batched: BatchedMode = "serial",
 ) -> EnvBase:
     """An env with batch ``batch_shape`` from ``env_fn``.
 
     ``env_fn(batch_size=batch_shape, seed=...)`` if the factory takes ``batch_size``,
     else ``env_fn(n_envs=prod(batch_shape), seed=...)``. A flat ``[B]`` result is
     reshaped (``BatchSizeTransform``); an unbatched ``[]`` one is rebuilt ``B`` times
-    with seeds ``seed, seed + 1, ...`` inside a ``SerialEnv`` (or ``ParallelEnv``).
+    with seeds ``seed, seed + 1, ...`` (``env_fn(n_envs=1, seed=seed + k)``) inside a
+    ``SerialEnv`` (``batched="serial"``) or ``ParallelEnv`` (``"parallel"``).
+
+    ``batched="adapter"`` is for PettingZoo ``ParallelEnv`` games: ``env_fn`` returns
+    either a ``PettingZooWrapper(game, seed=seed)`` (the same factory as for
+    ``"serial"``; the adapter takes the game out of each of the ``B`` wrappers,
+    :meth:`~netpg_torchrl.envs.PettingZooBatchedEnv.from_wrappers`, and keeps the
+    wrapper's group key and agent order) or the raw game (reset once with
+    ``seed + k``, group ``"agents"``). The result is one
+    :class:`~netpg_torchrl.envs.PettingZooBatchedEnv` of batch ``batch_shape`` (no
+    reshape transform), whose observations, rewards and done flags equal the
+    ``"serial"`` route's under the conditions its docstring states. Factories that
+    return anything else, or an env that is batched already, are used as in the
+    other modes when batched; an unbatched non-PettingZoo env raises.
+
+    ``batched="auto"``: ``"adapter"`` when ``env_fn`` gives a PettingZoo game (raw or in
+    a ``PettingZooWrapper``), ``"serial"`` for any other unbatched env (the drop-in
+    builder's default: the adapter's trajectories equal the ``SerialEnv``'s, 6-8x
+    faster, ``benchmarks/pettingzoo_route.py``).
     """
     check_env_fn(env_fn)
     _check_batched(batched)
     shape = tuple(check_batch_size(batch_shape, name="batch_shape"))
     total = math.prod(shape)
-    env = _call_factory(env_fn, shape, seed)
+    env = _call_factory(env_fn, shape, seed, allow_game=batched in ("adapter", "auto"))
+    if batched == "auto":
+        from torchrl.envs import PettingZooWrapper
+
+        pz = _is_pettingzoo_game(env) or isinstance(env, PettingZooWrapper)
+        batched = "adapter" if pz else "serial"
+    if batched == "adapter" and (_is_pettingzoo_game(env) or tuple(env.batch_size) == ()):
+        return _make_adapter(env_fn, env, shape, seed)
     bs = tuple(env.batch_size)
     if bs == shape:
         return env
@@ -179,3 +228,29 @@ def make_batched_env(
         f"env_fn returned an env with batch_size {bs}; expected [], [{total}] or {list(shape)} "
         f"(asked for n_envs={total})."
     )
+
+
+def _make_adapter(env_fn: EnvFn, probe, shape: tuple[int, ...], seed: int) -> EnvBase:
+    """``batched="adapter"``: one :class:`PettingZooBatchedEnv` over ``prod(shape)`` games."""
+    from torchrl.envs import PettingZooWrapper
+
+    from netpg_torchrl.envs.pettingzoo_batched import PettingZooBatchedEnv
+
+    name = getattr(env_fn, "__name__", type(env_fn).__name__)
+    is_game = _is_pettingzoo_game(probe)
+    if not is_game and not isinstance(probe, PettingZooWrapper):
+        probe.close()
+        raise ValueError(
+            f"batched='adapter' steps PettingZoo ParallelEnv games, but env_fn {name} returned "
+            f"an unbatched {type(probe).__name__}: return PettingZooWrapper(game, seed=seed) or "
+            "the game itself, or use batched='serial'."
+        )
+    probe.close()  # the sub-envs are rebuilt below, each with its own seed
+    made = [_call_factory(env_fn, (1,), seed + k, allow_game=True) for k in range(math.prod(shape))]
+    if is_game:
+        if not all(_is_pettingzoo_game(m) for m in made):
+            raise TypeError(f"env_fn {name} returned a mix of PettingZoo games and other envs.")
+        return PettingZooBatchedEnv(made, batch_size=shape, seed=seed)
+    if not all(isinstance(m, PettingZooWrapper) for m in made):
+        raise TypeError(f"env_fn {name} returned a mix of PettingZooWrappers and other envs.")
+    return PettingZooBatchedEnv.from_wrappers(made, batch_size=shape)

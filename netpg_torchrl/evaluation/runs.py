@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
-from netpg_torchrl.envs.batching import EnvFn, make_batched_env
+from netpg_torchrl.envs.batching import BatchedMode, EnvFn, make_batched_env
 from netpg_torchrl.evaluation.estimates import MeanEstimate
 from netpg_torchrl.evaluation.team_value import TeamValueEstimate, evaluate_team_value
 
@@ -54,7 +53,7 @@ def evaluate_runs(
     horizon: int,
     gamma: float,
     seed: int = 0,
-    batched: Literal["serial", "parallel"] = "serial",
+    batched: BatchedMode = "auto",
     exploration_type: ExplorationType = ExplorationType.RANDOM,
     confidence: float = 0.95,
     generator: torch.Generator | None = None,

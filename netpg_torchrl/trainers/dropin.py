@@ -7,9 +7,11 @@ so the same factory serves training and evaluation):
 1. the env with batch ``[R, L]`` (``[R, M, L]`` with ``M = samples_per_run > 1``):
    ``R`` independent runs, ``L`` rollout lanes of the estimator. A factory that
    returns a flat ``[B]`` batch (VMAS) is reshaped with TorchRL's
-   ``BatchSizeTransform``; an unbatched one (PettingZoo, batch ``[]``) is stacked
-   with ``SerialEnv`` first (``SerialEnv`` beat ``ParallelEnv`` on 2 cores for
-   these small Python envs; ``batched="parallel"`` switches);
+   ``BatchSizeTransform``; an unbatched PettingZoo game is stepped as one
+   :class:`~netpg_torchrl.envs.PettingZooBatchedEnv` over ``B`` games (``batched="auto"``;
+   the same trajectories as a ``SerialEnv`` of ``PettingZooWrapper``s, 6-8x faster),
+   any other unbatched env is stacked with ``SerialEnv`` (it beat ``ParallelEnv`` on 2
+   cores for these small Python envs; ``batched="parallel"`` switches);
 2. the coupled policy from the env's specs (:func:`~netpg_torchrl.modules.make_coupled_policy`);
 3. the two-horizon collector, :class:`~netpg_torchrl.objectives.NetPGLoss` and, for
    envs that cannot be reset to a state, a
@@ -43,6 +45,7 @@ from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.two_horizon import Truncation, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.batching import (
     BATCHED_MODES,
+    BatchedMode,
     EnvFn,
     ReshapeBatch,
     check_env_fn,
@@ -166,7 +169,7 @@ def make_dropin_netpg(
     period: int = 5,
     weights: str = "equal",
     seed: int = 0,
-    batched: Literal["serial", "parallel"] = "serial",
+    batched: BatchedMode = "auto",
     policy_kwargs: dict[str, Any] | None = None,
     baseline_kwargs: dict[str, Any] | None = None,
     baseline_warmup: int = 1,
@@ -224,7 +227,12 @@ def make_dropin_netpg(
         topology, period, weights: the communication graph and consensus weights.
         seed: derives every random stream (init and beliefs, actions, horizons, baseline
             init) and seeds the env(s) (sub-env k of a stacked env gets seed + k).
-        batched: how to stack an unbatched env.
+        batched: how to stack an unbatched env (:func:`make_batched_env`): ``"auto"``
+            (default) steps PettingZoo games in one
+            :class:`~netpg_torchrl.envs.PettingZooBatchedEnv` (``"adapter"``: the same
+            trajectories as the ``SerialEnv`` of ``PettingZooWrapper``s, 6-8x faster) and
+            stacks any other unbatched env in a ``SerialEnv`` (``"serial"``);
+            ``"parallel"``: a ``ParallelEnv``.
         policy_kwargs: forwarded to :func:`~netpg_torchrl.modules.make_coupled_policy`
             (``num_cells``, ``init_std``, ``belief_init``, ...). The head is an MLP
             (64x64 by default): it can represent policies a linear head cannot, at the
@@ -299,7 +307,9 @@ def make_dropin_netpg(
     if batched not in BATCHED_MODES:
         raise ValueError(
             f"batched={batched!r} must be one of {list(BATCHED_MODES)}: how an unbatched env "
-            "is stacked ('serial': SerialEnv, the default; 'parallel': ParallelEnv)."
+            "is stacked ('auto', the default: 'adapter' for PettingZoo games, else 'serial'; "
+            "'serial': SerialEnv; 'parallel': ParallelEnv; 'adapter': one PettingZooBatchedEnv "
+            "over the raw PettingZoo games)."
         )
     if isinstance(baseline_warmup, bool) or not isinstance(baseline_warmup, numbers.Integral):
         raise ValueError(f"baseline_warmup={baseline_warmup!r} must be an int >= 0.")
