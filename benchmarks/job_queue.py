@@ -21,6 +21,10 @@ hits every contender alike. It prints, with medians over blocks:
 3. **run-iterations per CPU second** of the newsvendor TorchRL pipeline (R=100, N=5,
    advantage; both collectors) against the synchronous reference loop.
 
+NetPG on the drop-in envs: 4 runs x 32 samples per iteration on both collectors (the
+queue with ``S`` lanes per run, ``S = 8`` the builder's default ``M // 4``); IPPO with
+``general_path.py``'s PPO settings.
+
 Output: ``benchmarks/results/job_queue/results.json``.
 """
 
@@ -55,7 +59,12 @@ OUT = ROOT / "benchmarks" / "results" / "job_queue" / "results.json"
 
 
 def build(env: str, collector: str, lanes_per_run: int | None = None):
-    """Drop-in NetPG on ``env`` with general_path.py's settings, on either collector."""
+    """Drop-in NetPG on ``env``, ``R=4`` runs x ``M=32`` samples, on either collector.
+
+    Balance: general_path.py's settings (the builder's defaults). PettingZoo newsvendor:
+    ``examples/pettingzoo_netpg.py``'s step settings, the builder's ``batched="auto"``
+    (one ``PettingZooBatchedEnv``).
+    """
     from netpg_torchrl.trainers import make_dropin_netpg
 
     extra = {} if collector == "sync" else {"collector": "queue", "lanes_per_run": lanes_per_run}
@@ -72,8 +81,8 @@ def build(env: str, collector: str, lanes_per_run: int | None = None):
             )
         return make_dropin_netpg(
             pz_newsvendor_fn,
-            n_replications=2,
-            samples_per_run=8,
+            n_replications=4,
+            samples_per_run=32,
             gamma=0.9,
             alpha0=0.1,
             seed=0,
@@ -220,14 +229,12 @@ def main(argv=None) -> dict:
         )
     result["newsvendor"] = res
 
-    for env, lanes in (("balance", (8, 16)), ("pettingzoo", (2,))):
-        print(f"== drop-in on {env}: NetPG sync / queue vs IPPO ==")
+    for env, lanes in (("balance", (8, 16, 32)), ("pettingzoo", (8, 16))):
+        print(f"== drop-in on {env} (R=4 x M=32): NetPG sync / queue (S lanes per run) vs IPPO ==")
         cont = {"ippo": PPOContender(build_ippo(env))}
-        cont["netpg_sync"] = Contender("sync", build(env, "sync"), 4 if env == "balance" else 2)
+        cont["netpg_sync"] = Contender("sync", build(env, "sync"), 4)
         for s in lanes:
-            cont[f"netpg_queue_S{s}"] = Contender(
-                "queue", build(env, "queue", s), 4 if env == "balance" else 2
-            )
+            cont[f"netpg_queue_S{s}"] = Contender("queue", build(env, "queue", s), 4)
         res = race(cont, warm, blocks)
         ippo = res["ippo"]["cpu_us_per_frame"]
         for k, v in res.items():
