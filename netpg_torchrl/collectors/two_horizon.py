@@ -304,9 +304,13 @@ class TwoHorizonCollector:
             td = env.step(td)
             steps = t + 1
             r = self._agent_reward(td)  # [*R, L, N, 1]
-            rw = r.index_select(nr, lane_of).view(*rep, d, w, *r.shape[nr + 1 :])
             k = t - start  # [*R, D, W]
-            alive_w = alive.index_select(nr, lane_of).view(*rep, d, w)
+            if d == 1:  # the windows are the lanes: no gather
+                rw = r.view(*rep, 1, w, *r.shape[nr + 1 :])
+                alive_w = alive.view(*rep, 1, w)
+            else:
+                rw = r.index_select(nr, lane_of).view(*rep, d, w, *r.shape[nr + 1 :])
+                alive_w = alive.index_select(nr, lane_of).view(*rep, d, w)
             active = (k >= 0) & (k <= t2) & alive_w
             wt = torch.exp(k.clamp_min(0).to(torch.float64) * log_sg).to(r.dtype)
             contrib = rw * (wt * active).view(*wt.shape, *([1] * (rw.ndim - wt.ndim)))
@@ -323,7 +327,8 @@ class TwoHorizonCollector:
             # a truncation that is not continued loses the steps after t: the sample is
             # cut if one of its windows still needed them (value lanes before their start
             # are restarted from the main lane, so only the main lane counts before then)
-            stops = (trunc & ~continued & alive).index_select(nr, lane_of).view(*rep, d, w)
+            stops = trunc & ~continued & alive
+            stops = (stops if d == 1 else stops.index_select(nr, lane_of)).view(*rep, d, w)
             lost = stops & (t < need) & ((k >= 0) | is_main)
             cut = cut | lost.any(-1)
             alive = alive & ~(term | (trunc & ~continued))
