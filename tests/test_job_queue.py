@@ -322,3 +322,37 @@ def test_bad_layouts_and_options():
         make_dropin_netpg(_finite_fn, n_replications=2, lanes_per_run=2)
     with pytest.raises(ValueError, match=r"collector='x' must be 'sync'"):
         make_dropin_netpg(_finite_fn, n_replications=2, collector="x")
+
+
+def test_pettingzoo_lanes_that_end_are_reset_before_they_step_again():
+    # mpe2 simple_spread with max_cycles=4 truncates every 4 steps; the adapter, like
+    # PettingZoo, refuses to step a finished episode, so the queue must reset ended
+    # lanes (idle or not) before the next step. It cannot be reset to a state, so a
+    # sample whose window reaches the limit is cut and dropped (the default).
+    mpe2 = pytest.importorskip("mpe2")
+    from torchrl.envs import PettingZooWrapper
+
+    from netpg_torchrl.envs.batching import make_batched_env
+    from netpg_torchrl.modules import make_coupled_policy
+
+    def spread_fn(*, n_envs: int, seed: int):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="PettingZoo in TorchRL is tested")
+            game = mpe2.simple_spread_v4.parallel_env(N=2, max_cycles=4)
+            return PettingZooWrapper(game, seed=seed)
+
+    env = make_batched_env(spread_fn, (6, 2), seed=0, batched="adapter")
+    policy = make_coupled_policy(env, n_replications=6, num_cells=(8,))
+    col = JobQueueCollector(
+        env, policy, gamma=0.9, estimator="q", group="agent", generator=_gen(0),
+        samples_per_run=3, start_every=3,  # jobs start at t = 0, 3, 6, ...; limits hit at 4
+    )  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        for _ in range(6):
+            batch = col.collect()
+            ready = batch["ready"]
+            cut = batch["T1"] + batch["T2"][..., 0] >= 4  # the window crosses a limit
+            assert torch.equal(batch["cut"][ready], cut[ready])
+            assert torch.equal(batch["valid"][ready], ~cut[ready])
+    env.close()

@@ -417,7 +417,10 @@ class JobQueueCollector(TwoHorizonCollector):
             main = value = none
             if t % self.start_every == 0:
                 main, value = self._assign()
-                td = self._fresh_reset(td, main & ~self.fresh)
+            # every step: lanes whose episode ended are reset before they step again (envs
+            # such as PettingZoo refuse to step a finished episode), with the new main jobs
+            td = self._fresh_reset(td, main & ~self.fresh)
+            if value is not none:
                 self.fresh &= ~value
                 td = self._restore(td, value, none)
             t += 1
