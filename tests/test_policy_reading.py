@@ -271,11 +271,15 @@ def test_estimator_choice_names_the_env_that_env_fn_returns(capsys):
     with pytest.raises(ValueError, match=re.escape(f"but {user} cannot be reset to one")):
         choose_estimator(env, "advantage")
     env.close(raise_if_closed=False)
-    make_dropin_netpg(
-        _newsvendor_fn, n_replications=1, policy_kwargs={"num_cells": (4,)},
-        baseline_kwargs={"num_cells": (4,)}, baseline_warmup=0,
-    )  # fmt: skip
-    assert f"estimator='learned_baseline': {user} cannot be reset" in capsys.readouterr().out
+    for batched, named in (
+        ("serial", user),
+        ("auto", "NewsvendorParallelEnv (from env_fn _newsvendor_fn, batched in a PettingZooBatchedEnv)"),
+    ):  # fmt: skip
+        make_dropin_netpg(
+            _newsvendor_fn, n_replications=1, policy_kwargs={"num_cells": (4,)},
+            baseline_kwargs={"num_cells": (4,)}, baseline_warmup=0, batched=batched,
+        )  # fmt: skip
+        assert f"estimator='learned_baseline': {named} cannot be reset" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(

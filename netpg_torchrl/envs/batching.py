@@ -250,7 +250,10 @@ def _make_adapter(env_fn: EnvFn, probe, shape: tuple[int, ...], seed: int) -> En
     if is_game:
         if not all(_is_pettingzoo_game(m) for m in made):
             raise TypeError(f"env_fn {name} returned a mix of PettingZoo games and other envs.")
-        return PettingZooBatchedEnv(made, batch_size=shape, seed=seed)
-    if not all(isinstance(m, PettingZooWrapper) for m in made):
-        raise TypeError(f"env_fn {name} returned a mix of PettingZooWrappers and other envs.")
-    return PettingZooBatchedEnv.from_wrappers(made, batch_size=shape)
+        out = PettingZooBatchedEnv(made, batch_size=shape, seed=seed)
+    else:
+        if not all(isinstance(m, PettingZooWrapper) for m in made):
+            raise TypeError(f"env_fn {name} returned a mix of PettingZooWrappers and other envs.")
+        out = PettingZooBatchedEnv.from_wrappers(made, batch_size=shape)
+    out.env_fn_name = name  # for messages that name the user's env (choose_estimator)
+    return out

@@ -67,6 +67,9 @@ class MLPFeatures(nn.Module):
     def __init__(self, template: nn.Module):
         super().__init__()
         self.template = copy.deepcopy(template).to("meta")
+        #: ``nn.Sequential`` of ``nn.Linear`` and parameter-free elementwise layers: run as
+        #: batched matmuls over the copies instead of ``vmap(functional_call)``
+        self._layers = _sequential_layers(self.template)
 
     def forward(self, params: TensorDictBase, obs: torch.Tensor, n_rep_dims: int) -> torch.Tensor:
         rep = params.batch_size[:n_rep_dims]
@@ -75,6 +78,8 @@ class MLPFeatures(nn.Module):
         n = obs.shape[-2]
         r = int(torch.Size(rep).numel())
         flat = params.reshape(r, *params.batch_size[n_rep_dims:])
+        if self._layers is not None:
+            return self._forward_sequential(flat, obs, rep, lanes, params.batch_size[n_rep_dims:])
         p = flat.flatten_keys(".").to_dict()
         x = obs.reshape(r, *lanes, n, obs.shape[-1]).movedim(-2, 1)  # [r, N, *L, d]
 
@@ -87,6 +92,52 @@ class MLPFeatures(nn.Module):
         out = torch.vmap(f, in_dims=(0, 0))(p, x)  # [r, *A, *L, K]
         out = out.movedim(tuple(range(1, 1 + agent_dims)), tuple(range(-1 - agent_dims, -1)))
         return out.reshape(*rep, *lanes, *params.batch_size[n_rep_dims:], out.shape[-1])
+
+    def _forward_sequential(self, flat, obs, rep, lanes, agents) -> torch.Tensor:
+        """The template's layers on every copy at once: ``x W^T + b`` as one batched matmul
+        per ``nn.Linear`` (weights ``[r, *A, out, in]``), the other layers elementwise.
+
+        The same operations as the ``vmap`` path, which they replace for speed (about 2x
+        on the drop-in's 64x64 heads); ``tests/test_heads.py`` checks the two agree.
+        """
+        r, n = flat.batch_size[0], obs.shape[-2]
+        x = obs.reshape(r, -1, n, obs.shape[-1]).movedim(-2, 1)  # [r, N_owner, l, d]
+        h = x if len(agents) == 1 else x.unsqueeze(1)  # [r, (1,) N_owner, l, d]
+        for name, layer in self._layers:
+            if name is None:
+                h = layer(h)
+                continue
+            sub = flat.get(name)
+            h = torch.einsum("...ji,...li->...lj", sub.get("weight"), h)
+            bias = sub.get("bias", None)
+            if bias is not None:
+                h = h + bias.unsqueeze(-2)
+        na = len(agents)
+        h = h.movedim(tuple(range(1, 1 + na)), tuple(range(-1 - na, -1)))  # [r, l, *A, K]
+        return h.reshape(*rep, *lanes, *agents, h.shape[-1])
+
+
+#: layers without parameters that act elementwise (safe on any leading dims)
+_ELEMENTWISE = (
+    nn.Tanh, nn.ReLU, nn.Sigmoid, nn.ELU, nn.GELU, nn.SiLU, nn.LeakyReLU, nn.Identity,
+    nn.Softplus, nn.Mish, nn.Hardtanh, nn.Tanhshrink,
+)  # fmt: skip
+
+
+def _sequential_layers(template: nn.Module) -> list[tuple[str | None, nn.Module]] | None:
+    """``[(name or None, layer)]`` if ``template`` is a Sequential of ``nn.Linear`` (named
+    by its key) and elementwise layers (``None``) only, else ``None`` (the ``vmap`` path)."""
+    if type(template) is not nn.Sequential:
+        return None
+    layers = []
+    for name, layer in template.named_children():
+        if type(layer) is nn.Linear:
+            layers.append((name, layer))
+        elif type(layer) in _ELEMENTWISE and not any(True for _ in layer.parameters()):
+            layers.append((None, layer))
+        else:
+            return None
+    return layers
 
 
 def stack_module_params(modules: list[nn.Module]) -> TensorDict:

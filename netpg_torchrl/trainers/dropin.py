@@ -81,7 +81,9 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
     the library's wrappers around it: they look through ``TransformedEnv`` layers and
     a ``SerialEnv`` / ``ParallelEnv`` stack (its sub-env class read from the metadata
     TorchRL took from a first instance, its factory named), e.g.
-    ``PettingZooWrapper (from env_fn make_env, stacked in a SerialEnv)``.
+    ``PettingZooWrapper (from env_fn make_env, stacked in a SerialEnv)``, or the game
+    a :class:`~netpg_torchrl.envs.PettingZooBatchedEnv` steps, e.g.
+    ``NewsvendorParallelEnv (from env_fn make_env, batched in a PettingZooBatchedEnv)``.
     """
     from torchrl.envs import TransformedEnv
     from torchrl.envs.batched_envs import BatchedEnvBase
@@ -103,6 +105,13 @@ def choose_estimator(env: EnvBase, estimator: DropinEstimator | None = None) -> 
         made = f"from env_fn {fn}, " if fn and fn != "<lambda>" else ""
         name = f"{user} ({made}stacked in a {layers[-1]})"
         inner_restorable = bool(getattr(meta, "supports_set_state", False))
+    elif type(inner).__name__ == "PettingZooBatchedEnv" and inner.__dict__.get("_envs"):
+        # the adapter steps the raw games: name the game and the factory
+        user = type(inner.__dict__["_envs"][0]).__name__
+        fn = inner.__dict__.get("env_fn_name")
+        made = f"from env_fn {fn}, " if fn and fn != "<lambda>" else ""
+        name = f"{user} ({made}batched in a PettingZooBatchedEnv)"
+        inner_restorable = False
     else:
         user = name = type(inner).__name__
         inner_restorable = supports_reset_to_state(inner)
