@@ -58,10 +58,30 @@ from general_path import (  # noqa: E402
 OUT = ROOT / "benchmarks" / "results" / "job_queue" / "results.json"
 
 
+def vmas_navigation_fn(*, n_envs: int, seed: int):
+    """VMAS navigation as in ``examples/vmas_netpg.py``: 2 agents, 25 steps, continuous."""
+    from torchrl.envs import VmasEnv
+
+    return VmasEnv("navigation", num_envs=n_envs, continuous_actions=True, max_steps=25,
+                   n_agents=2, collisions=False, seed=seed)  # fmt: skip
+
+
+def ippo(env: str):
+    """IPPO on ``env``: general_path.py's, and on navigation the comparison's PPO settings."""
+    if env != "navigation":
+        return build_ippo(env)
+    from netpg_torchrl.baselines import PPOTrainer
+    from netpg_torchrl.runs.comparison import ComparisonSettings, ppo_config
+
+    s = ComparisonSettings()
+    return PPOTrainer(vmas_navigation_fn, ppo_config(s.ppo, 0.9, 0), algorithm="ippo")
+
+
 def build(env: str, collector: str, lanes_per_run: int | None = None):
     """Drop-in NetPG on ``env``, ``R=4`` runs x ``M=32`` samples, on either collector.
 
-    Balance: general_path.py's settings (the builder's defaults). PettingZoo newsvendor:
+    Balance and navigation: the builder's defaults (balance as in general_path.py,
+    navigation as in examples/vmas_netpg.py's env). PettingZoo newsvendor:
     ``examples/pettingzoo_netpg.py``'s step settings, the builder's ``batched="auto"``
     (one ``PettingZooBatchedEnv``).
     """
@@ -70,9 +90,9 @@ def build(env: str, collector: str, lanes_per_run: int | None = None):
     extra = {} if collector == "sync" else {"collector": "queue", "lanes_per_run": lanes_per_run}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if env == "balance":
+        if env in ("balance", "navigation"):
             return make_dropin_netpg(
-                vmas_balance_fn,
+                vmas_balance_fn if env == "balance" else vmas_navigation_fn,
                 n_replications=4,
                 samples_per_run=32,
                 seed=0,
@@ -203,12 +223,34 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument(
+        "--envs", default="newsvendor,balance,navigation,pettingzoo",
+        help="comma-separated subset of newsvendor, balance, navigation, pettingzoo",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     blocks, warm = (2, 1) if args.quick else (8, 2)
     load0 = os.getloadavg()
     result: dict = {"quick": args.quick, "torch_threads": 1, "platform": platform.platform()}
 
+    envs = args.envs.split(",")
+    if "newsvendor" in envs:
+        result["newsvendor"] = pipeline_race(warm, blocks)
+    lanes = {"balance": (8, 16, 32), "navigation": (8, 16, 32), "pettingzoo": (8, 16)}
+    for env in [e for e in envs if e in lanes]:
+        result[env] = dropin_race(env, lanes[env], warm, blocks)
+    result["loadavg_before_after"] = [load0, os.getloadavg()]
+    print(f"load average before {load0}, after {os.getloadavg()}")
+    out = args.out or (None if args.quick else OUT)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        old = json.loads(out.read_text()) if out.exists() else {}
+        out.write_text(json.dumps({**old, **result}, indent=1))  # keeps envs not rerun
+        print(f"wrote {out}")
+    return result
+
+
+def pipeline_race(warm: int, blocks: int) -> dict:
     print("== newsvendor TorchRL pipeline (R=100, N=5, advantage) vs the sync reference ==")
     res = race(
         {
@@ -227,35 +269,28 @@ def main(argv=None) -> dict:
             f"({res[k]['speed_vs_sync_reference']:.2f}x the reference's {ref:.3f}), "
             f"utilisation {res[k]['utilisation']:.1%}"
         )
-    result["newsvendor"] = res
+    return res
 
-    for env, lanes in (("balance", (8, 16, 32)), ("pettingzoo", (8, 16))):
-        print(f"== drop-in on {env} (R=4 x M=32): NetPG sync / queue (S lanes per run) vs IPPO ==")
-        cont = {"ippo": PPOContender(build_ippo(env))}
-        cont["netpg_sync"] = Contender("sync", build(env, "sync"), 4)
-        for s in lanes:
-            cont[f"netpg_queue_S{s}"] = Contender("queue", build(env, "queue", s), 4)
-        res = race(cont, warm, blocks)
-        ippo = res["ippo"]["cpu_us_per_frame"]
-        for k, v in res.items():
-            if k == "ippo":
-                print(f"  ippo            {ippo:.0f} us per frame")
-                continue
-            v["used_step_vs_ippo_frame"] = v["cpu_us_per_used_step"] / ippo
-            print(
-                f"  {k:15s} {v['cpu_us_per_used_step']:.0f} us per used step "
-                f"({v['used_step_vs_ippo_frame']:.2f}x IPPO), {v['cpu_us_per_computed_step']:.0f} "
-                f"per computed, utilisation {v['utilisation']:.1%}"
-            )
-        result[env] = res
-    result["loadavg_before_after"] = [load0, os.getloadavg()]
-    print(f"load average before {load0}, after {os.getloadavg()}")
-    out = args.out or (None if args.quick else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(result, indent=1))
-        print(f"wrote {out}")
-    return result
+
+def dropin_race(env: str, lanes: tuple[int, ...], warm: int, blocks: int) -> dict:
+    print(f"== drop-in on {env} (R=4 x M=32): NetPG sync / queue (S lanes per run) vs IPPO ==")
+    cont = {"ippo": PPOContender(ippo(env))}
+    cont["netpg_sync"] = Contender("sync", build(env, "sync"), 4)
+    for s in lanes:
+        cont[f"netpg_queue_S{s}"] = Contender("queue", build(env, "queue", s), 4)
+    res = race(cont, warm, blocks)
+    ippo_us = res["ippo"]["cpu_us_per_frame"]
+    print(f"  ippo            {ippo_us:.0f} us per frame")
+    for k, v in res.items():
+        if k == "ippo":
+            continue
+        v["used_step_vs_ippo_frame"] = v["cpu_us_per_used_step"] / ippo_us
+        print(
+            f"  {k:15s} {v['cpu_us_per_used_step']:.0f} us per used step "
+            f"({v['used_step_vs_ippo_frame']:.2f}x IPPO), {v['cpu_us_per_computed_step']:.0f} "
+            f"per computed, utilisation {v['utilisation']:.1%}"
+        )
+    return res
 
 
 if __name__ == "__main__":

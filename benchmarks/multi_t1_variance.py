@@ -1,104 +1,55 @@
-"""Gradient variance per env step: ``t1_draws = D`` vs the paper's single ``T1`` draw.
+"""Gradient variance per env step of ``t1_draws = D``: now a view of ``estimator_variance.py``.
 
-On the finite game of ``tests/test_unbiasedness.py`` (3 agents, 2 states, 2 actions,
-exact beliefs, coupled policy), ``R`` independent runs per setting; per run the
-gradient estimate is the mean over its ``D`` draws. Printed per estimator and ``D``:
+Superseded by ``benchmarks/estimator_variance.py``, which measures every estimator
+option (``t1_draws``, ``samples_per_run``, the estimators, the learned baseline) through
+the drop-in builder, with bootstrap standard errors, CPU seconds and the bias check.
+This script keeps its command line and runs that benchmark on the finite game with the
+``D`` options only:
 
-* ``var``: total variance of one run's estimate (sum over coordinates);
-* ``steps``: env steps the collector spent per run (all lanes; the batch runs until
-  its slowest run is done, as in training);
-* ``own``: the steps a run needs by itself (main lane to its last window, plus each
-  value window), independent of the batch;
-* ``var*steps`` and ``var*own`` relative to ``D = 1``: the variance at an equal
-  env-step budget (< 1: the option is more sample-efficient).
+    .venv/bin/python benchmarks/multi_t1_variance.py [--runs 8000] [--gamma 0.6 0.9]
+        [--draws 1 2 4 8] [--estimators q advantage td] [--out DIR]
 
-    .venv/bin/python benchmarks/multi_t1_variance.py [--runs 4000] [--gamma 0.6 0.9]
+(results: ``benchmarks/results/estimator_variance/multi_t1/``).
+
+What changed against this script's earlier numbers: it counted ``steps`` as the loop
+length of one batch of *all* its 4000 runs (the slowest of 4000 samples sets every
+lane's length), not of a training batch; ``estimator_variance.py`` charges each run the
+``env_steps`` of a training batch of ``--train-runs`` runs (default 4), and prints the
+lane-steps the samples use by themselves (``own``) next to it. Its ratios are against the
+paper's estimator (advantage, D=1); divide by an estimator's own D=1 row for the earlier
+per-estimator ratios.
 """
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
-import torch
-from tensordict import TensorDict
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from netpg_torchrl.collectors import TwoHorizonCollector, lanes_for
-from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame
-from netpg_torchrl.modules import (
-    CoupledCategoricalHead,
-    CoupledPolicy,
-    MLPFeatures,
-    make_belief_copies,
-    stack_module_params,
-)
-from netpg_torchrl.objectives import NetPGLoss
-
-N, S, K = 3, 2, 2
+import estimator_variance  # noqa: E402
 
 
-def _template() -> torch.nn.Module:
-    return torch.nn.Linear(S, K, bias=False)
-
-
-def _theta() -> torch.Tensor:
-    torch.manual_seed(0)  # only the modules' init, overwritten
-    theta = stack_module_params([_template() for _ in range(N)])
-    g = torch.Generator().manual_seed(1)
-    return theta.apply(lambda p: torch.randn(p.shape, generator=g))["weight"]
-
-
-def measure(estimator: str, draws: int, runs: int, gamma: float, seed: int):
-    theta = TensorDict({"weight": _theta()}, [N])
-    copies = make_belief_copies(theta.unsqueeze(0).expand(runs, N).clone(), init="exact")
-    policy = CoupledPolicy(
-        CoupledCategoricalHead(copies, features=MLPFeatures(_template())),
-        generator=torch.Generator().manual_seed(seed),
-    )
-    env = FiniteMarkovPotentialGame(
-        n_agents=N, n_states=S, n_actions=K, batch_size=[runs, lanes_for(estimator, draws)], seed=3
-    )
-    col = TwoHorizonCollector(
-        env,
-        policy,
-        gamma=gamma,
-        estimator=estimator,
-        generator=torch.Generator().manual_seed(seed + 1),
-        t1_draws=draws,
-    )
-    batch = col.collect()
-    loss = NetPGLoss(policy, estimator=estimator, gamma=gamma)
-    loss(batch)["loss_netpg"].backward()
-    grad = -policy.copies["weight"].grad
-    est = torch.diagonal(grad, dim1=1, dim2=2).movedim(-1, 1).flatten(1)  # [R, N*K*S]
-    var = est.var(0).sum().item()
-    steps = batch["env_steps"].reshape(runs, -1).sum(-1).double().mean().item()
-    t1 = batch["T1"].reshape(runs, draws)
-    t2 = batch["T2"].reshape(runs, draws, -1)
-    offset = torch.tensor([0, 0, 1][: t2.shape[-1]])
-    end = t1.unsqueeze(-1) + offset + t2
-    own = (end[..., 0].max(-1).values + 1) + (t2[..., 1:] + 1).sum((-1, -2))
-    return var, steps, own.double().mean().item()
-
-
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runs", type=int, default=4000)
-    parser.add_argument("--gamma", type=float, nargs="+", default=[0.6, 0.9])
+    parser.add_argument("--runs", type=int, default=None)
+    parser.add_argument("--gamma", type=float, nargs="+", default=[0.6, 0.9], choices=[0.6, 0.9])
     parser.add_argument("--draws", type=int, nargs="+", default=[1, 2, 4, 8])
-    parser.add_argument("--estimators", nargs="+", default=["q", "advantage", "td"])
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    for gamma in args.gamma:
-        for estimator in args.estimators:
-            base = None
-            for d in args.draws:
-                var, steps, own = measure(estimator, d, args.runs, gamma, seed=10 + d)
-                base = base or (var * steps, var * own)
-                print(
-                    f"gamma={gamma} {estimator:9s} D={d}: var={var:.4g} steps={steps:.1f} "
-                    f"own={own:.1f} var*steps={var * steps / base[0]:.3f} "
-                    f"var*own={var * own / base[1]:.3f}"
-                )
+    parser.add_argument("--estimators", nargs="+", default=["q", "advantage", "td"],
+                        choices=["q", "advantage", "td"])  # fmt: skip
+    parser.add_argument("--points", nargs="+", default=["init"])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", type=Path, default=estimator_variance.OUT / "multi_t1")
+    args = parser.parse_args(argv)
+    options = [f"{e},D={d}" for e in args.estimators for d in args.draws]
+    forward = ["--games", *(f"finite_g{g}" for g in args.gamma), "--options", *options,
+               "--points", *args.points, "--out", str(args.out)]  # fmt: skip
+    if args.runs is not None:
+        forward += ["--runs", str(args.runs)]
+    if args.quick:
+        forward.append("--quick")
+    return estimator_variance.main(forward)
 
 
 if __name__ == "__main__":

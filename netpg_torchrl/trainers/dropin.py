@@ -198,7 +198,12 @@ def make_dropin_netpg(
             see :func:`make_batched_env`.
         n_replications: ``R`` independent runs.
         samples_per_run: ``M`` two-horizon samples per run and iteration, averaged
-            by the loss (``1`` is the paper's Algorithm ``alg_est_PG``).
+            by the loss (``1`` is the paper's Algorithm ``alg_est_PG``). On natively
+            batched envs (VMAS, ``NewsvendorEnv``, the finite games) pass 32:
+            ``benchmarks/estimator_variance.py`` measured 0.08-0.12x the gradient variance
+            per CPU second of ``M = 1`` (i.i.d. samples, one batched step for all), at
+            1.9-2.1x the counted env steps with ``collector="sync"`` (idle lanes; the
+            used env steps do not change).
         estimator: see the module docstring; ``None`` picks one and prints why.
         gamma: the discount.
         alpha0, beta, step_rule: the step sizes, ``alpha_t = alpha0 / t^beta``. With
