@@ -1,33 +1,32 @@
 """Nash gap of drop-in NetPG on random finite Markov potential games (coupled and independent).
 
-Runs :func:`examples.finite_mpg_netpg.train` (the example's own loop, same defaults) on
+Runs :func:`examples.finite_mpg_netpg.train` (the example's own loop, same defaults:
+a larger batch in the first iterations, ``M_t = max(128, 16384 t^(-1.5))``, and 40
+consensus rounds per iteration on the complete graph for coupled policies) on
 
-* the main game, ``N=8, S=2, K=4`` (``--main-time`` seconds per kind), and
-* larger games (``--games``, ``--large-time`` seconds per game and kind),
+* the main game, ``N=8, S=2, K=4`` (``--main-time`` CPU seconds per kind), and
+* larger games (``--games``, ``--large-time`` CPU seconds per game and kind, with
+  ``--large-extra`` flags for the example),
 
-and writes to ``benchmarks/results/finite_mpg/``:
+prints the gap as it goes, and writes to ``--out`` (default ``benchmarks/results/finite_mpg/``):
 
-* ``history.csv``: one row per evaluation and run (game, kind, run, iteration, wall
-  seconds, env steps per run, Nash gap / uniform policy's gap, true-parameter and
-  played policies);
-* ``summary.json``: settings, uniform gaps, final gaps, when every run reached the target;
+* ``history.csv``: one row per evaluation and run (game, kind, run, iteration, CPU and
+  wall seconds, samples per run of that iteration, env steps per run, Nash gap /
+  uniform policy's gap of the true-parameter and of the played policies);
+* ``summary.json``: settings, uniform gaps, final gaps, when every run reached the
+  target (CPU and wall seconds), load averages before and after each run;
 * ``nash_gap.png``: the gap against iterations and env steps for the main game, and
-  against wall time for every game (mean over runs, band: min to max over runs).
+  against CPU seconds for every game (mean over runs, band: min to max over runs).
 
-    python benchmarks/finite_mpg.py                        # ~17 min on 2 cores (2 runs at once)
+    python benchmarks/finite_mpg.py                                   # full: 600 CPU s per kind + larger games
+    python benchmarks/finite_mpg.py --games --main-time 200 --jobs 2 --out benchmarks/results/finite_mpg/warmup
+                                                                      # the committed warmup/ results
     python benchmarks/finite_mpg.py --main-time 60 --large-time 20 --games 4x2x2   # smoke
 
-The committed results (``benchmarks/results/finite_mpg/``) came from
-
-    python benchmarks/finite_mpg.py --games --out benchmarks/results/finite_mpg/beta0.75
-    python benchmarks/finite_mpg.py --main-time 0 --out benchmarks/results/finite_mpg/beta0.75_large
-    python benchmarks/finite_mpg.py --out benchmarks/results/finite_mpg/beta0.5 --extra --alpha0 1.0 --beta 0.5
-
-(the example's defaults, ``alpha0=2, beta=0.75``; the last one is the earlier
-``alpha0=1, beta=0.5`` setting, whose gaps wander back up: no Robbins-Monro).
-
-Wall times depend on the machine's load: the summary records ``os.getloadavg()``
-before and after each run; ``--jobs 2`` (default) runs two at once, one thread each.
+The time limits are CPU seconds of the process that trains (``time.process_time``),
+so that a shared machine's load does not change how much training a run gets; wall
+seconds are recorded beside them. ``--jobs 1`` (default) runs one game at a time,
+one torch thread.
 """
 
 from __future__ import annotations
@@ -55,26 +54,34 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument(
-        "--main-time", type=float, default=600.0, help="seconds per kind, N=8 S=2 K=4 (0: skip)"
+        "--main-time", type=float, default=600.0, help="CPU seconds per kind, N=8 S=2 K=4 (0: skip)"
     )
     p.add_argument(
-        "--large-time", type=float, default=90.0, help="seconds per larger game and kind"
+        "--large-time", type=float, default=150.0, help="CPU seconds per larger game and kind"
     )
     p.add_argument(
-        "--games", nargs="*", default=["6x3x3", "8x4x4", "10x2x3"],
+        "--games", nargs="*", default=["8x4x4", "12x2x3"],
         help="larger games as NxSxK",
     )  # fmt: skip
     p.add_argument("--kinds", nargs="*", default=["coupled", "independent"])
     p.add_argument("--out", type=Path, default=OUT)
     p.add_argument(
-        "--jobs", type=int, default=2, help="runs at once (processes of one thread each)"
+        "--jobs", type=int, default=1, help="runs at once (processes of one thread each)"
     )
+    p.add_argument(
+        "--large-extra", default="--warmup-samples 4096",
+        help="flags for the example in the larger games (one string)",
+    )  # fmt: skip
+    p.add_argument(
+        "--merge", nargs="*", type=Path, default=None,
+        help="no training: combine earlier --out folders (history.csv + summary.json) into --out",
+    )  # fmt: skip
     p.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="flags for the example")
     return p.parse_args(argv)
 
 
 def run_one(n: int, s: int, k: int, kind: str, seconds: float, extra: list[str]) -> dict:
-    print(f"=== {n}x{s}x{k} {kind}, {seconds:g} s ===", flush=True)
+    print(f"=== {n}x{s}x{k} {kind}, {seconds:g} CPU s, extra flags {extra} ===", flush=True)
     flags = [
         "--n-agents", str(n), "--n-states", str(s), "--n-actions", str(k),
         "--time-limit", str(seconds), *(["--independent"] if kind == "independent" else []),
@@ -88,16 +95,45 @@ def run_one(n: int, s: int, k: int, kind: str, seconds: float, extra: list[str])
     return out
 
 
+def load_results(folder: Path) -> list[dict]:
+    """The results of an earlier run, rebuilt from its ``summary.json`` and ``history.csv``."""
+    summary = json.loads((folder / "summary.json").read_text())
+    rows: dict[tuple, dict] = {}
+    with (folder / "history.csv").open() as f:
+        for rec in csv.DictReader(f):
+            key = (rec["game"], rec["kind"], int(rec["iteration"]))
+            row = rows.setdefault(key, {
+                "iteration": int(rec["iteration"]), "cpu_s": float(rec["cpu_s"]),
+                "wall_s": float(rec["wall_s"]), "samples_per_run": int(rec["samples_per_run"]),
+                "env_steps_per_run": float(rec["env_steps_per_run"]), "gap_rel": [],
+                "gap_rel_played": [],
+            })  # fmt: skip
+            row["gap_rel"].append(float(rec["gap_rel"]))
+            row["gap_rel_played"].append(float(rec["gap_rel_played"]))
+    out = []
+    for entry in summary:
+        mine = [
+            r for (g, k, _), r in sorted(rows.items()) if g == entry["game"] and k == entry["kind"]
+        ]
+        out.append({
+            "game": entry["game"], "settings": entry["settings"], "uniform_gap": entry["uniform_gap"],
+            "reached": entry["reached_target"], "loadavg_before": entry["loadavg_before"],
+            "loadavg_after": entry["loadavg_after"], "rows": mine,
+        })  # fmt: skip
+    return out
+
+
 def write_csv(results: list[dict], path: Path) -> None:
     with path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["game", "kind", "run", "iteration", "wall_s", "env_steps_per_run",
-                    "gap_rel", "gap_rel_played"])  # fmt: skip
+        w.writerow(["game", "kind", "run", "iteration", "cpu_s", "wall_s", "samples_per_run",
+                    "env_steps_per_run", "gap_rel", "gap_rel_played"])  # fmt: skip
         for res in results:
             kind = res["settings"]["kind"]
             for row in res["rows"]:
                 for r, (g, gp) in enumerate(zip(row["gap_rel"], row["gap_rel_played"])):
-                    w.writerow([res["game"], kind, r, row["iteration"], f"{row['wall_s']:.2f}",
+                    w.writerow([res["game"], kind, r, row["iteration"], f"{row['cpu_s']:.2f}",
+                                f"{row['wall_s']:.2f}", row["samples_per_run"],
                                 f"{row['env_steps_per_run']:.0f}", f"{g:.6g}", f"{gp:.6g}"])  # fmt: skip
 
 
@@ -116,7 +152,7 @@ def plot(results: list[dict], path: Path, main_game: str) -> None:
         mean, lo, hi = gaps.mean(-1), gaps.amin(-1), gaps.amax(-1)
         x_it = [row["iteration"] for row in res["rows"]]
         x_steps = [row["env_steps_per_run"] for row in res["rows"]]
-        x_wall = [row["wall_s"] for row in res["rows"]]
+        x_wall = [row["cpu_s"] for row in res["rows"]]
         games = sorted({r["game"] for r in results})
         color = colors[games.index(game) % len(colors)]
         targets = [(axes[2], x_wall)]
@@ -129,7 +165,7 @@ def plot(results: list[dict], path: Path, main_game: str) -> None:
     for ax, xlabel, title in (
         (axes[0], "iteration", f"N x S x K = {main_game}: gap vs iterations"),
         (axes[1], "env steps per run (all lanes)", f"{main_game}: gap vs env steps"),
-        (axes[2], "wall seconds (shared 2-core machine)", "every game: gap vs wall time"),
+        (axes[2], "CPU seconds of the training process", "every game: gap vs CPU time"),
     ):
         ax.set_yscale("log")
         ax.axhline(5, color="gray", lw=0.8, ls=":", label="5% target")
@@ -151,18 +187,23 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     main_game = "8x2x4"
-    plan = [(8, 2, 4, kind, args.main_time) for kind in args.kinds if args.main_time > 0]
+    plan = [
+        (8, 2, 4, kind, args.main_time, args.extra) for kind in args.kinds if args.main_time > 0
+    ]
+    large_extra = [*args.large_extra.split(), *args.extra]
     for g in args.games:
         n, s, k = (int(x) for x in g.split("x"))
-        plan += [(n, s, k, kind, args.large_time) for kind in args.kinds]
-    if args.jobs > 1:
+        plan += [(n, s, k, kind, args.large_time, large_extra) for kind in args.kinds]
+    if args.merge is not None:
+        results = [res for folder in args.merge for res in load_results(folder)]
+    elif args.jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            futures = [pool.submit(run_one, *job, args.extra) for job in plan]
+            futures = [pool.submit(run_one, *job) for job in plan]
             results = [f.result() for f in futures]  # in plan order
     else:
-        results = [run_one(*job, args.extra) for job in plan]
+        results = [run_one(*job) for job in plan]
     write_csv(results, args.out / "history.csv")
     summary = []
     for res in results:
@@ -170,22 +211,23 @@ def main(argv: list[str] | None = None) -> None:
         summary.append({
             "game": res["game"], "kind": res["settings"]["kind"],
             "uniform_gap": res["uniform_gap"], "iterations": final["iteration"],
-            "wall_s": final["wall_s"], "env_steps_per_run": final["env_steps_per_run"],
+            "cpu_s": final["cpu_s"], "wall_s": final["wall_s"],
+            "env_steps_per_run": final["env_steps_per_run"],
             "final_gap_rel": final["gap_rel"], "final_gap_rel_played": final["gap_rel_played"],
             "reached_target": res["reached"], "loadavg_before": res["loadavg_before"],
             "loadavg_after": res["loadavg_after"], "settings": res["settings"],
         })  # fmt: skip
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
     plot(results, args.out / "nash_gap.png", main_game)
-    print(f"\n{'game':>8} {'kind':>12} {'iters':>6} {'wall s':>7} {'env steps/run':>14} "
-          f"{'final gap mean':>15} {'max':>7} {'all <= target at':>17}")  # fmt: skip
+    print(f"\n{'game':>8} {'kind':>12} {'iters':>6} {'cpu s':>6} {'wall s':>7} {'env steps/run':>14} "
+          f"{'final gap mean':>15} {'max':>7} {'all <= target at (cpu)':>23}")  # fmt: skip
     for row in summary:
         g = torch.tensor(row["final_gap_rel"]) * 100
         hit = row["reached_target"]
-        when = "-" if hit is None else f"{hit['wall_s']:.0f} s"
-        print(f"{row['game']:>8} {row['kind']:>12} {row['iterations']:6d} {row['wall_s']:7.0f} "
-              f"{row['env_steps_per_run']:14,.0f} {float(g.mean()):14.1f}% {float(g.max()):6.1f}% "
-              f"{when:>17}")  # fmt: skip
+        when = "-" if hit is None else f"{hit['cpu_s']:.0f} s (it. {hit['iteration']})"
+        print(f"{row['game']:>8} {row['kind']:>12} {row['iterations']:6d} {row['cpu_s']:6.0f} "
+              f"{row['wall_s']:7.0f} {row['env_steps_per_run']:14,.0f} {float(g.mean()):14.1f}% "
+              f"{float(g.max()):6.1f}% {when:>23}")  # fmt: skip
     print(f"results: {args.out}")
 
 

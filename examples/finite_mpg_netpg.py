@@ -7,14 +7,43 @@ plus per-agent shaping terms, so that rewards differ between agents while the ga
 stays an MPG for the discount ``gamma``). Training is ``make_dropin_netpg`` with a
 tabular head (``num_cells=[]``: logits linear in the one-hot state), the paper's
 advantage estimator (the env can be reset to a state) and ``samples_per_run``
-two-horizon samples per run and iteration. Every ``--eval-every`` iterations the
+two-horizon samples per run and iteration, with a larger batch in the first
+iterations (``--warmup-samples``, see :func:`samples_at`). Every ``--eval-every`` iterations the
 script prints the exact Nash gap of each run's *true-parameter* policy (every belief
 replaced by the owners' parameters; :func:`~netpg_torchrl.evaluation.nash_gap.nash_gap`)
 relative to the uniform policy's gap, and of the *played* policy (each agent's own
-view). It stops at ``--time-limit`` seconds or ``--iterations``.
+view). It stops after ``--time-limit`` CPU seconds of this process
+(``time.process_time``: on a shared machine wall time can be much longer; both are
+printed) or ``--iterations``.
 
-    python examples/finite_mpg_netpg.py                   # coupled, N=8, S=2, K=4, 10 min cap
+Why a larger batch at the start (``--warmup-samples M_1``): the early steps are the
+longest (``alpha_t = alpha0 / t^beta``), and on this game they decide which basin a
+run falls into. With exact gradients plus i.i.d. Gaussian noise of the estimator's size
+at ``M = 128`` (SD 0.37 per coordinate; the estimator's SNR is 0.68 per agent at the
+uniform policy), the coupled policies of eq. ``eq_policy`` at this script's steps
+(``alpha0=2, beta=0.75``, normalised) ended 4 of 8 runs at saturated non-Nash profiles
+(gaps 9.8-94% of the uniform policy's after 600 iterations; exact gradients from
+there stay put), while the same noise switched off for only the first 5 iterations
+gave 8 of 8 at 1.7-3.0% after 300 (independent policies: 4 of 4 at 1.7-2.3% with the
+noise throughout). So the batch follows the step: ``M_t = M_1 t^(-2 beta)`` (rounded
+up to ``M`` times a power of two, never below ``--samples-per-run M``), which keeps
+``alpha_t / sqrt(M_t)``, the noise a step adds, at most its ``t = 1`` value until ``M_t``
+reaches ``M``. The estimator is the same at every ``M_t`` (a mean of ``M_t`` independent
+two-horizon samples), so the condition under which it is unbiased is unchanged: exact
+beliefs. A change of ``M_t`` moves the trainer's whole state (parameters, beliefs, step
+schedule, random streams) into a trainer built for the new batch (:func:`rebuild`).
+
+Why 40 consensus rounds on the complete graph (``--topology complete
+--consensus-rounds 40``, coupled only): the warm-up's precise gradients are only
+precise if the beliefs are close to the truth, and one round per iteration of
+``tv_star`` left ``belief_error_rel`` at 0.63-0.87 over the first 30 iterations (mean
+gap 28.5%, max 45.5% at iteration 33), against 0.000 with 40 rounds (10.0% / 13.0% at
+iteration 40). Several rounds per iteration are one step of eq. ``eq_local_update``
+over a composed graph (:func:`extra_consensus`), so this is still the paper's algorithm.
+
+    python examples/finite_mpg_netpg.py                   # coupled, N=8, S=2, K=4, 10 CPU-min cap
     python examples/finite_mpg_netpg.py --independent     # the paper's "Ind" policies
+    python examples/finite_mpg_netpg.py --warmup-samples 0   # a fixed batch of --samples-per-run
     python examples/finite_mpg_netpg.py --time-limit 30   # smoke run
 """
 
@@ -31,6 +60,7 @@ import torch
 from netpg_torchrl.envs.random_mpg import RandomMarkovPotentialGame
 from netpg_torchrl.evaluation.nash_gap import nash_gap, tabular_policy
 from netpg_torchrl.trainers.dropin import make_dropin_netpg
+from netpg_torchrl.transforms.belief_error import belief_error_relative
 
 
 class _Help(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
@@ -49,6 +79,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--independent", action="store_true", help="independent policies (no beliefs)")
     p.add_argument("--replications", type=int, default=4, help="independent runs R")
     p.add_argument("--samples-per-run", type=int, default=128, help="two-horizon samples M per run")
+    p.add_argument(
+        "--warmup-samples",
+        type=int,
+        default=16384,
+        help="M_1, the batch of the first iteration; M_t = max(M, M_1 t^(-2 beta)) (0: fixed M)",
+    )
     p.add_argument("--estimator", default="advantage", choices=["advantage", "td", "q"])
     p.add_argument("--alpha0", type=float, default=2.0, help="alpha_t = alpha0 / t^beta")
     p.add_argument(
@@ -60,12 +96,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=["plain", "normalized"],
         help="'plain': the paper's alpha_t * grad; 'normalized': alpha_t * grad / running RMS",
     )
-    p.add_argument("--topology", default="tv_star", help="communication graph (coupled only)")
+    p.add_argument("--topology", default="complete", help="communication graph (coupled only)")
+    p.add_argument(
+        "--consensus-rounds",
+        type=int,
+        default=40,
+        help="rounds of eq_local_update per iteration (coupled only; round r uses G_{t+r})",
+    )
     p.add_argument(
         "--seed", type=int, default=0, help="trainer seed (init, actions, horizons, env)"
     )
     p.add_argument("--iterations", type=int, default=100_000, help="iteration cap")
-    p.add_argument("--time-limit", type=float, default=600.0, help="wall-clock cap in seconds")
+    p.add_argument(
+        "--time-limit", type=float, default=600.0, help="cap in CPU seconds of this process"
+    )
     p.add_argument("--eval-every", type=int, default=20, help="iterations between Nash gaps")
     p.add_argument("--target", type=float, default=0.05, help="gap / uniform gap to report")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: best on 2 cores)")
@@ -73,7 +117,58 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.replications < 1 or args.samples_per_run < 1 or args.eval_every < 1:
         p.error("--replications, --samples-per-run and --eval-every must be >= 1")
+    if args.consensus_rounds < 1:
+        p.error("--consensus-rounds must be >= 1 (1: the trainer's single round per iteration)")
+    if args.warmup_samples < 0:
+        p.error("--warmup-samples must be >= 0 (0: a fixed batch of --samples-per-run)")
     return args
+
+
+def samples_at(t: int, *, samples_per_run: int, warmup_samples: int, beta: float) -> int:
+    """``M_t``, the samples per run of iteration ``t >= 1``.
+
+    ``M_1 t^(-2 beta)`` rounded up to ``samples_per_run * 2^k`` (few distinct batch
+    shapes, so few trainers to build), and never below ``samples_per_run``; with
+    ``warmup_samples <= samples_per_run`` it is ``samples_per_run`` throughout. With
+    ``alpha_t = alpha0 t^(-beta)`` this keeps ``alpha_t / sqrt(M_t)`` (a step's noise) at
+    most its ``t = 1`` value ``alpha0 / sqrt(M_1)`` while ``M_t > samples_per_run``.
+    """
+    want = warmup_samples * float(t) ** (-2.0 * beta)
+    if want <= samples_per_run:
+        return samples_per_run
+    return samples_per_run * 2 ** math.ceil(math.log2(want / samples_per_run) - 1e-9)
+
+
+def extra_consensus(trainer, rounds: int) -> None:
+    """Rounds ``2..rounds`` of eq. ``eq_local_update`` after the trainer's own (round 1, on ``G_t``).
+
+    Round ``r`` mixes over ``G_{t+r-1}``. ``k`` rounds in a row are one consensus step
+    over the composed graph (an edge wherever a path of ``k`` steps exists) with the
+    product of the ``k`` weight matrices as its weights: still row-stochastic, the
+    owner's row still pinned (Assumption ``as_com_weights`` (ii)-(iii)), every weight on
+    the composed graph at least ``h^k`` (i), and Assumption ``as_connect`` holds for it
+    whenever it holds for ``G_t``. So this is the paper's Algorithm ``alg_DFP`` on another
+    communication graph, not another algorithm; it only shrinks the belief error (on
+    the complete graph with equal weights by ``(1 - 1/N)^k`` per iteration for a fixed
+    owner, 0.875^40 = 0.005 at ``N = 8``).
+    """
+    t = trainer.iteration - 1  # the trainer mixed over G_t and then advanced
+    for r in range(1, rounds):
+        trainer.consensus.mix_(trainer.copies, step=t + r, check_finite=False)
+
+
+def rebuild(trainer, build, samples: int):
+    """``build(samples)`` with ``trainer``'s whole state loaded (:meth:`NetPGTrainer.state_dict`).
+
+    Parameters and beliefs, optimizer and step schedule (``alpha_t`` and the normalised
+    rule's running scale), iteration and consensus step, and every random stream carry
+    over; only the batch shape ``[R, samples, L]`` changes. The old env is closed.
+    """
+    state = trainer.state_dict()
+    trainer.collector.env.close()
+    new = build(samples)
+    new.load_state_dict(state)
+    return new
 
 
 def make_env_fn(args: argparse.Namespace):
@@ -96,61 +191,83 @@ def train(args: argparse.Namespace, *, log=print) -> dict:
     s, n, k = args.n_states, args.n_agents, args.n_actions
     uniform = torch.full((s, n, k), 1.0 / k, dtype=torch.float64)
     uniform_gap = float(nash_gap(game, uniform, args.gamma).gap)
+
+    def build(samples: int):
+        return make_dropin_netpg(
+            env_fn,
+            n_replications=args.replications,
+            samples_per_run=samples,
+            estimator=args.estimator,
+            gamma=args.gamma,
+            alpha0=args.alpha0,
+            beta=args.beta,
+            step_rule=args.step_rule,
+            growth_warning=None,  # near-deterministic tabular policies: growth is expected
+            coupled=not args.independent,
+            topology=args.topology,
+            seed=args.seed,
+            policy_kwargs={"num_cells": []},
+            verbose=False,
+        )
+
+    def batch(t: int) -> int:
+        return samples_at(
+            t, samples_per_run=args.samples_per_run, warmup_samples=args.warmup_samples,
+            beta=args.beta,
+        )  # fmt: skip
+
     t0 = time.perf_counter()
-    trainer = make_dropin_netpg(
-        env_fn,
-        n_replications=args.replications,
-        samples_per_run=args.samples_per_run,
-        estimator=args.estimator,
-        gamma=args.gamma,
-        alpha0=args.alpha0,
-        beta=args.beta,
-        step_rule=args.step_rule,
-        growth_warning=None,  # near-deterministic tabular policies: growth is expected
-        coupled=not args.independent,
-        topology=args.topology,
-        seed=args.seed,
-        policy_kwargs={"num_cells": []},
-        verbose=False,
-    )
+    current = batch(1)
+    trainer = build(current)
     build_s = time.perf_counter() - t0
     kind = "independent" if args.independent else "coupled"
     log(
         f"[finite-mpg] {kind}: N={n} S={s} K={k} ({k**n:,} joint actions), gamma={args.gamma}, "
-        f"R={args.replications} runs x M={args.samples_per_run} samples, alpha0={args.alpha0}, "
+        f"R={args.replications} runs x M={args.samples_per_run} samples (M_1={current}), alpha0={args.alpha0}, "
         f"beta={args.beta} ({args.step_rule}), estimator={args.estimator}; uniform policy's Nash gap {uniform_gap:.4f}"
     )
     log(
-        f"{'iter':>6} {'wall s':>7} {'env steps/run':>14} {'gap/uniform: mean':>18} {'max':>7} {'played':>7}"
+        f"{'iter':>6} {'cpu s':>7} {'wall s':>7} {'env steps/run':>14} {'gap/uniform: mean':>18} "
+        f"{'max':>7} {'played':>7} {'belief err rel':>14}"
     )
     rows: list[dict] = []
     steps = torch.zeros(args.replications, dtype=torch.float64)
-    reached_s = reached_steps = reached_it = None
-    start = time.perf_counter()
+    reached_s = reached_steps = reached_it = reached_wall = None
+    start, cpu0 = time.perf_counter(), time.process_time()
     it = 0
+    belief_rel = float("nan")
 
     def evaluate():
-        nonlocal reached_s, reached_steps, reached_it
-        wall = time.perf_counter() - start
+        nonlocal reached_s, reached_steps, reached_it, reached_wall
+        wall, cpu = time.perf_counter() - start, time.process_time() - cpu0
         true = nash_gap(game, tabular_policy(trainer.policy, s, view="true"), args.gamma).gap
         played = nash_gap(game, tabular_policy(trainer.policy, s, view="played"), args.gamma).gap
         rel, rel_played = true / uniform_gap, played / uniform_gap
         row = {
-            "iteration": it, "wall_s": wall, "env_steps_per_run": float(steps.mean()),
+            "iteration": it, "cpu_s": cpu, "wall_s": wall, "samples_per_run": current,
+            "env_steps_per_run": float(steps.mean()), "belief_error_rel": belief_rel,
             "gap_rel": rel.tolist(), "gap_rel_played": rel_played.tolist(),
         }  # fmt: skip
         rows.append(row)
         if reached_s is None and float(rel.max()) <= args.target:
-            reached_s, reached_steps, reached_it = wall, float(steps.mean()), it
+            reached_s, reached_steps, reached_it, reached_wall = cpu, float(steps.mean()), it, wall
         log(
-            f"{it:6d} {wall:7.1f} {float(steps.mean()):14,.0f} {100 * float(rel.mean()):17.1f}% "
-            f"{100 * float(rel.max()):6.1f}% {100 * float(rel_played.mean()):6.1f}%"
+            f"{it:6d} {cpu:7.1f} {wall:7.1f} {float(steps.mean()):14,.0f} "
+            f"{100 * float(rel.mean()):17.1f}% {100 * float(rel.max()):6.1f}% "
+            f"{100 * float(rel_played.mean()):6.1f}% {belief_rel:14.3f}"
         )
 
     evaluate()
-    while it < args.iterations and time.perf_counter() - start < args.time_limit:
+    while it < args.iterations and time.process_time() - cpu0 < args.time_limit:
+        wanted = batch(it + 1)
+        if wanted != current:  # same algorithm, a trainer built for the new batch shape
+            trainer, current = rebuild(trainer, build, wanted), wanted
         metrics = trainer.step()
         it += 1
+        belief_rel = float(metrics["belief_error_rel"].mean())
+        if trainer.consensus is not None and args.consensus_rounds > 1:
+            extra_consensus(trainer, args.consensus_rounds)
+            belief_rel = float(belief_error_relative(trainer.copies).mean())
         steps += metrics["env_steps"].reshape(args.replications, -1)[:, 0].double()
         if not math.isfinite(float(metrics["grad_norm"].mean())):
             raise FloatingPointError(f"non-finite gradient at iteration {it}; lower --alpha0.")
@@ -162,20 +279,22 @@ def train(args: argparse.Namespace, *, log=print) -> dict:
     if reached_s is None:
         log(
             f"[finite-mpg] not every run reached gap <= {100 * args.target:g}% of the uniform "
-            f"policy's in {final['wall_s']:.0f} s ({it} iterations); final max "
+            f"policy's in {final['cpu_s']:.0f} CPU s ({final['wall_s']:.0f} s wall, {it} iterations); final max "
             f"{100 * max(final['gap_rel']):.1f}%"
         )
     else:
         log(
             f"[finite-mpg] every run reached gap <= {100 * args.target:g}% of the uniform policy's "
-            f"after {reached_s:.0f} s, {reached_it} iterations, {reached_steps:,.0f} env steps per run"
+            f"after {reached_s:.0f} CPU s ({reached_wall:.0f} s wall), {reached_it} iterations, "
+            f"{reached_steps:,.0f} env steps per run"
         )
     out = {
         "settings": {**{k_: (str(v) if isinstance(v, Path) else v) for k_, v in vars(args).items()},
                      "kind": kind, "policy_kwargs": {"num_cells": []}},
         "uniform_gap": uniform_gap, "build_s": build_s, "rows": rows,
         "reached": None if reached_s is None else
-        {"wall_s": reached_s, "iteration": reached_it, "env_steps_per_run": reached_steps},
+        {"cpu_s": reached_s, "wall_s": reached_wall, "iteration": reached_it,
+         "env_steps_per_run": reached_steps},
     }  # fmt: skip
     return out
 

@@ -218,8 +218,8 @@ def test_example_runs_and_reports_gaps(tmp_path, capsys):
     spec.loader.exec_module(mod)
     out = mod.main(
         ["--n-agents", "3", "--n-states", "2", "--n-actions", "2", "--replications", "2",
-         "--samples-per-run", "4", "--iterations", "4", "--eval-every", "2",
-         "--json", str(tmp_path / "h.json")]
+         "--samples-per-run", "4", "--warmup-samples", "16", "--iterations", "4",
+         "--eval-every", "2", "--json", str(tmp_path / "h.json")]
     )  # fmt: skip
     assert [r["iteration"] for r in out["rows"]] == [0, 2, 4]
     first = out["rows"][0]
