@@ -1,8 +1,10 @@
 """NetPG vs independent PG vs IPPO / MAPPO on the same envs, under one yardstick.
 
-    python benchmarks/compare_baselines.py                 # full run (~15 min on 2 loaded cores)
+    python benchmarks/compare_baselines.py                 # full run (~45 min on 2 loaded cores)
     python benchmarks/compare_baselines.py --quick         # seconds; used by the test suite
     python benchmarks/compare_baselines.py --pilot         # the alpha0 / PPO-config pilot
+    python benchmarks/compare_baselines.py --pilot-dropin  # the drop-in variants' pilot
+    python benchmarks/compare_baselines.py --add newsvendor/netpg_lb   # one more variant
     python benchmarks/compare_baselines.py --replot        # redraw PNGs + results.md from results.json
 
 Algorithms
@@ -19,7 +21,20 @@ Algorithms
   except the discount.
 * on VMAS ``balance``: ``ippo``, ``mappo`` and ``netpg`` through the drop-in builder
   (:func:`~netpg_torchrl.trainers.dropin.make_dropin_netpg`: coupled tanh-Gaussian MLP
-  heads, learned-baseline estimator since VMAS cannot be reset to a state), untuned.
+  heads, learned-baseline estimator since VMAS cannot be reset to a state), untuned
+  (the committed settings, ``ComparisonSettings.netpg_balance``).
+* ``netpg_<name>`` (both envs): drop-in variants, ``ComparisonSettings.dropin[env]``
+  (:func:`~netpg_torchrl.runs.comparison.settings.default_dropin` says what each is and
+  why; picked by ``--pilot-dropin``, ``pilot_dropin.json``). On the newsvendor they run
+  ``make_dropin_netpg`` on :func:`~netpg_torchrl.runs.comparison.envs.nv_dropin_fn`
+  (``batch_size=`` factory: reset-to-state, so the paper's advantage estimator), are
+  evaluated by the same yardstick (``DropinNetPGDriver``: ``evaluate_runs`` on the same
+  factory), and the fused ``netpg`` stays as the reference. A variant may carry
+  ``cpu_cap_per_run`` (its trainer gets ``R x`` the CPU cap, the total of ``R`` one-seed
+  runs, with an extra evaluation where it passes the cap) and ``env_steps_factor``
+  (``f x`` the env-step budget); the legends and ``results.json`` name every setting.
+  The targets of issue 12 are read from the curves in ``results.md``
+  (:func:`~netpg_torchrl.runs.comparison.summary.targets`).
 
 Yardstick (identical for every algorithm of an env)
 ---------------------------------------------------
@@ -81,6 +96,7 @@ evaluate-on-progress loop), ``trials`` (a trial is the plain, picklable
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -113,8 +129,11 @@ from netpg_torchrl.runs.comparison import (  # noqa: E402
     plan_trials,
     ppo_config,
     run_trial_record,
+    summarize_algo,
+    targets,
 )
 from netpg_torchrl.runs.comparison.plotting import plot_env  # noqa: E402
+from netpg_torchrl.runs.comparison.settings import default_dropin  # noqa: E402
 from netpg_torchrl.runs.stats import seed_ci  # noqa: E402
 from netpg_torchrl.sweeps.runners import LocalRunner, make_runner, run_calls  # noqa: E402
 
@@ -147,8 +166,26 @@ def quick_settings(seeds: int = 2) -> ComparisonSettings:
             policy_kwargs={"num_cells": (8,)},
             baseline_kwargs={"num_cells": (8,)},
         ),
+        dropin=_quick_dropin(),
         quick=True,
     )
+
+
+def _quick_dropin() -> dict:
+    """The full run's drop-in variants, with small heads and batches on balance, the common
+    env-step budget, and two lanes per queued run on the newsvendor (seconds, not tens)."""
+    dropin = default_dropin()
+    for kw in dropin["newsvendor"].values():
+        kw.pop("env_steps_factor", None)
+        if kw.get("collector") == "queue":
+            kw.update(samples_per_run=2, lanes_per_run=2)
+    for kw in dropin["balance"].values():
+        m = min(kw.get("samples_per_run", 1), 4)
+        kw.update(samples_per_run=m, policy_kwargs={"num_cells": (8,)},
+                  baseline_kwargs={"num_cells": (8,)})  # fmt: skip
+        if kw.get("collector") == "queue":
+            kw["lanes_per_run"] = min(kw.get("lanes_per_run") or 1, m)
+    return dropin
 
 
 def settings_from_args(args: argparse.Namespace) -> ComparisonSettings:
@@ -231,6 +268,99 @@ def pilot(out: Path, iterations: int, seconds: float) -> dict:
     return report
 
 
+#: The drop-in pilot's candidates (``--pilot-dropin``): short budgets, the full run's seeds.
+DROPIN_CANDIDATES: dict[str, dict[str, dict]] = {
+    "newsvendor": {
+        "netpg_sync_m1_plain": dict(collector="sync", samples_per_run=1, step_rule="plain",
+                                    alpha0=0.1, policy_kwargs={"num_cells": ()}),
+        "netpg_queue_m1_plain": dict(collector="queue", samples_per_run=1, lanes_per_run=1,
+                                     step_rule="plain", alpha0=0.1,
+                                     policy_kwargs={"num_cells": ()}),
+        "netpg_queue_m1_plain_a03": dict(collector="queue", samples_per_run=1, lanes_per_run=1,
+                                         step_rule="plain", alpha0=0.3,
+                                         policy_kwargs={"num_cells": ()}),
+        "netpg_queue_m4_plain_a03": dict(collector="queue", samples_per_run=4, lanes_per_run=2,
+                                         step_rule="plain", alpha0=0.3,
+                                         policy_kwargs={"num_cells": ()}),
+        "netpg_queue_m1_norm": dict(collector="queue", samples_per_run=1, lanes_per_run=1,
+                                    step_rule="normalized", alpha0=0.2,
+                                    policy_kwargs={"num_cells": ()}),
+        "netpg_sync_m1_d4_plain": dict(collector="sync", samples_per_run=1, t1_draws=4,
+                                       step_rule="plain", alpha0=0.1,
+                                       policy_kwargs={"num_cells": ()}),
+        "netpg_sync_m1_d4_plain_a02": dict(collector="sync", samples_per_run=1, t1_draws=4,
+                                           step_rule="plain", alpha0=0.2,
+                                           policy_kwargs={"num_cells": ()}),
+        "netpg_sync_m1_norm_a1": dict(collector="sync", samples_per_run=1, step_rule="normalized",
+                                   alpha0=1.0, policy_kwargs={"num_cells": ()}),
+    },
+    "balance": {
+        "netpg_queue_m8_s8_norm_a02": dict(
+            collector="queue", samples_per_run=8, lanes_per_run=8, step_rule="normalized",
+            alpha0=0.2,
+        ),
+        "netpg_sync_m32_norm_a02": dict(
+            collector="sync", samples_per_run=32, step_rule="normalized", alpha0=0.2
+        ),
+        "netpg_queue_m16_s16_norm": dict(collector="queue", samples_per_run=16,
+                                         lanes_per_run=16, step_rule="normalized", alpha0=0.05),
+        "netpg_queue_m32_s16_norm": dict(collector="queue", samples_per_run=32,
+                                         lanes_per_run=16, step_rule="normalized", alpha0=0.05),
+        "netpg_queue_m32_s32_norm": dict(collector="queue", samples_per_run=32,
+                                         lanes_per_run=32, step_rule="normalized", alpha0=0.05),
+        "netpg_sync_m32_norm": dict(collector="sync", samples_per_run=32,
+                                    step_rule="normalized", alpha0=0.05),
+    },
+}  # fmt: skip
+
+
+def pilot_dropin(out: Path, envs: tuple[str, ...], seeds: int, names: tuple[str, ...] = ()) -> dict:
+    """The drop-in variants' pilot: each candidate of :data:`DROPIN_CANDIDATES` on a short
+    budget (newsvendor 40k env steps per run or 40 CPU s; balance the full run's 25 CPU s
+    cap), ``seeds`` replications, run one after the other in this process (only ``names``
+    if given). Writes ``pilot_dropin.json`` (per candidate: final value with its CI, env
+    steps, CPU s; a later call adds to it)."""
+    torch.set_num_threads(1)
+    s = ComparisonSettings(seeds=seeds, workers=1, envs=envs)
+    s.newsvendor = dataclasses.replace(s.newsvendor, env_steps=40_000, cpu_cap_s=40.0,
+                                       eval_points=3)  # fmt: skip
+    s.balance = dataclasses.replace(s.balance, eval_points=3)
+    s.dropin = {env: DROPIN_CANDIDATES[env] for env in envs}
+    path = out / "pilot_dropin.json"
+    report = json.loads(path.read_text()) if path.exists() else {}
+    report.setdefault("budgets", {})
+    for env in envs:
+        report["budgets"][env] = dataclasses.asdict(s.budget(env))
+        report.setdefault(env, {})
+        for name in DROPIN_CANDIDATES[env]:
+            if names and name not in names:
+                continue
+            t0 = time.perf_counter()
+            rec = run_trial_record(s, name, env, 0)
+            if "error" in rec:
+                report[env][name] = {"error": rec["error"]}
+            else:
+                finals = [run["points"][-1] for run in rec["runs"]]
+                report[env][name] = {
+                    "settings": rec["settings"],
+                    "final": seed_ci([p["value"] for p in finals]),
+                    "env_steps": finals[0]["env_steps"],
+                    "cpu_s": finals[0]["cpu_s"],
+                    "iterations": [p["iteration"] for p in finals],
+                    "curve": [seed_ci([run["points"][k]["value"] for run in rec["runs"]])
+                              | {"env_steps": rec["runs"][0]["points"][k]["env_steps"],
+                                 "cpu_s": rec["runs"][0]["points"][k]["cpu_s"]}
+                              for k in range(len(rec["runs"][0]["points"]))],
+                    "job_s": time.perf_counter() - t0,
+                }  # fmt: skip
+            print(env, name, json.dumps({k: v for k, v in report[env][name].items()
+                                          if k in ("final", "env_steps", "cpu_s", "error")}),
+                  flush=True)  # fmt: skip
+            out.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(report, indent=2, default=str))
+    return report
+
+
 def _read_pilot() -> dict | None:
     """Summary of ``pilot.json`` (from ``--pilot``) in the default output folder, if any."""
     path = ROOT / "benchmarks" / "results" / "baselines" / "pilot.json"
@@ -271,10 +401,46 @@ def write_outputs(out: Path, envs: dict, meta: dict) -> dict:
     return payload
 
 
+def add_variants(out: Path, s: ComparisonSettings, jobs: list[str], command: str) -> dict:
+    """Run the trials ``jobs`` (``env/algorithm``) here and add them to ``out/results.json``.
+
+    For a variant added after a full run: its runs are summarised as the full run's are,
+    the env's targets are recomputed, and ``meta.added`` records the command, the job's
+    wall time and the load, so the report says which rows were run separately.
+    """
+    payload = json.loads((out / "results.json").read_text())
+    envs, meta = payload["envs"], payload["meta"]
+    for job in jobs:
+        env, algo = job.split("/", 1)
+        if env not in envs:
+            raise SystemExit(f"--add {job}: results.json has no env {env!r} (has {sorted(envs)}).")
+        load0 = _loadavg()
+        rec = run_trial_record(s, algo, env, 0)
+        if "error" in rec:
+            raise SystemExit(f"--add {job} failed: {rec['error']}\n{rec['traceback']}")
+        envs[env]["algorithms"][algo] = summarize_algo(rec["runs"], [rec], algo)
+        envs[env]["targets"] = targets(env, envs[env])
+        meta.setdefault("added", []).append({"job": rec["job"], "command": command,
+                                             "job_s": round(rec["job_s"], 1),
+                                             "loadavg_start": load0, "loadavg_end": _loadavg()})  # fmt: skip
+        meta.setdefault("jobs", {})[rec["job"]] = round(rec["job_s"], 1)
+    return write_outputs(out, envs, meta)
+
+
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny budgets (seconds), for the tests")
     p.add_argument("--pilot", action="store_true", help="run the alpha0 / PPO pilot only")
+    p.add_argument(
+        "--pilot-dropin", action="store_true", help="run the drop-in NetPG variants' pilot only"
+    )
+    p.add_argument("--pilot-names", default="", help="--pilot-dropin: only these candidates")
+    p.add_argument(
+        "--add",
+        default="",
+        help="run only these trials (env/algorithm, comma-separated) and add them to "
+        "results.json in --out, e.g. newsvendor/netpg_lb",
+    )
     p.add_argument(
         "--replot", action="store_true", help="redraw PNGs and results.md from results.json"
     )
@@ -302,7 +468,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.replot:
         payload = json.loads((args.out / "results.json").read_text())
         for name, env in payload["envs"].items():
+            env["targets"] = targets(name, env)  # derived: recomputed with the current rules
             plot_env(name, env, args.out / f"{name}.png")
+        (args.out / "results.json").write_text(json.dumps(payload, indent=2, default=str))
         (args.out / "results.md").write_text(markdown(payload["envs"], payload["meta"]))
         return payload
 
@@ -310,11 +478,17 @@ def main(argv: list[str] | None = None) -> dict:
         rep = pilot(args.out, iterations=400, seconds=40.0)
         print(json.dumps(rep, indent=2))
         return rep
+    if args.pilot_dropin:
+        envs = tuple(e for e in args.envs.split(",") if e)
+        names = tuple(n for n in args.pilot_names.split(",") if n)
+        return pilot_dropin(args.out, envs, args.seeds or ComparisonSettings().seeds, names)
 
     s = settings_from_args(args)
     command = "python benchmarks/compare_baselines.py " + " ".join(
         sys.argv[1:] if argv is None else argv
     )
+    if args.add:
+        return add_variants(args.out, s, [j for j in args.add.split(",") if j], command.strip())
     t0 = time.perf_counter()
     load0 = _loadavg()
     trials = plan_trials(s)

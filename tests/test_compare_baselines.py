@@ -72,7 +72,9 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert data["meta"]["total_wall_s"] == pytest.approx(payload["meta"]["total_wall_s"])
     nv = data["envs"]["newsvendor"]
     assert nv["errors"] == []
-    assert set(nv["algorithms"]) == {"netpg", "ind", "ippo", "mappo"}
+    assert set(nv["algorithms"]) == {
+        "netpg", "ind", "ippo", "mappo", "netpg_dropin", "netpg_queue", "netpg_lb"
+    }  # fmt: skip
     for algo, res in nv["algorithms"].items():
         assert res["n_seeds"] == 2, algo
         assert (
@@ -85,12 +87,28 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert nv["references"]["optimal"]["mean"] == pytest.approx(
         nv["references"]["optimal"]["monte_carlo"], abs=1e-6
     )
+    # the drop-in variants: the paper's advantage estimator on the reset-to-state env
+    for algo in ("netpg_dropin", "netpg_queue"):
+        st = nv["algorithms"][algo]["settings"]
+        assert st["estimator"] == "advantage" and st["label"].startswith("NetPG drop-in"), algo
+        assert st["replications_as_seeds"] == 2
+    assert nv["algorithms"]["netpg_queue"]["settings"]["collector"] == "queue"
+    assert nv["algorithms"]["netpg_lb"]["settings"]["estimator"] == "learned_baseline"
+    assert set(nv["targets"]["algorithms"]) == set(nv["algorithms"])
+    assert nv["targets"]["threshold"] == pytest.approx(
+        nv["references"]["optimal"]["mean"]
+        - 0.01 * (nv["references"]["optimal"]["mean"] - nv["references"]["random"]["mean"])
+    )
     bal = data["envs"]["balance"]
     assert {"ippo", "mappo"} <= set(bal["algorithms"])
+    assert bal["errors"] == [] and {"netpg_queue", "netpg_m32"} <= set(bal["algorithms"])
+    assert bal["algorithms"]["netpg_queue"]["settings"]["collector"] == "queue"
+    assert {"netpg", "netpg_m32", "netpg_queue"} == set(bal["targets"]["algorithms"])
     # NetPG on VMAS: either it ran, or a TODO says why it did not
     assert "netpg" in bal["algorithms"] or any("netpg" in t for t in bal["todo"])
     md = (tmp_path / "results.md").read_text()
-    for label in ("NetPG", "Ind", "IPPO", "MAPPO", "uniform random", "optimal permutation"):
+    for label in ("NetPG", "Ind", "IPPO", "MAPPO", "uniform random", "optimal permutation",
+                  "NetPG drop-in [netpg_queue: queue", "Target (issue 12)"):  # fmt: skip
         assert label in md, label
     # --replot redraws from results.json alone: the report and the figures
     pngs = {n: (tmp_path / n).read_bytes() for n in ("newsvendor.png", "balance.png")}
@@ -100,6 +118,28 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert (tmp_path / "results.md").read_text() == md
     for name, data in pngs.items():
         assert (tmp_path / name).read_bytes() == data, name
+
+
+def test_add_runs_one_variant_and_merges_it_into_results_json(cb, tmp_path):
+    s = tiny_settings()
+    s.dropin = {"newsvendor": {"netpg_dropin": dict(collector="sync", step_rule="plain",
+                                                    alpha0=0.1, policy_kwargs=_LINEAR)}}  # fmt: skip
+    refs = run_trial(s, "refs", "newsvendor", 0)
+    envs = aggregate([{**refs, "job_s": 0.0}], s)
+    meta = {"command": "x", "total_wall_s": 1.0, "machine": "m", "loadavg_start": "0",
+            "loadavg_end": "0", "alpha0_choice": "a", "ppo_overrides": {}}  # fmt: skip
+    cb.write_outputs(tmp_path, envs, meta)
+    out = cb.add_variants(tmp_path, s, ["newsvendor/netpg_dropin"], "python cmd --add")
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["meta"]["added"][0]["job"] == "newsvendor/netpg_dropin"
+    assert data["meta"]["added"][0]["command"] == "python cmd --add"
+    algo = data["envs"]["newsvendor"]["algorithms"]["netpg_dropin"]
+    assert algo["n_seeds"] == 2 and algo["settings"]["estimator"] == "advantage"
+    assert "netpg_dropin" in data["envs"]["newsvendor"]["targets"]["algorithms"]
+    assert out["envs"]["newsvendor"]["algorithms"].keys() == {"netpg_dropin"}
+    assert "NetPG drop-in [netpg_dropin" in (tmp_path / "results.md").read_text()
+    with pytest.raises(SystemExit, match="has no env 'balance'"):
+        cb.add_variants(tmp_path, s, ["balance/netpg"], "c")
 
 
 def test_script_keeps_its_old_names(cb):
@@ -185,7 +225,84 @@ def test_progress_loop_stops_at_the_cpu_cap(fake_time):
     assert fraction_done(0.0, type("C", (), {"cpu": 2.0})(), budget) == 0.5
 
 
+def test_progress_loop_evaluates_at_a_cpu_mark_inside_a_longer_budget(fake_time):
+    budget = EnvBudget(env_steps=10**9, cpu_cap_s=10.0, eval_points=2, eval_episodes=1, horizon=1)
+    drv = FakeDriver(fake_time)
+    points, stopped = run_on_progress(drv, budget, cpu_marks=(3.0,))
+    assert stopped == "cpu_cap" and drv.chunks == 10
+    assert [p["cpu_s"] for p in points[0]] == [0.0, 3.0, 10.0]
+    assert [p.get("cpu_mark") for p in points[0]] == [None, 3.0, None]
+    # negative control: without the mark only the start and the stop are evaluated
+    fake_time[0] = 0.0
+    points, _ = run_on_progress(FakeDriver(fake_time), budget)
+    assert [p["cpu_s"] for p in points[0]] == [0.0, 10.0]
+
+
 # --------------------------------------------------------------------------- drivers and trials
+
+_LINEAR = {"num_cells": ()}
+
+
+def test_dropin_newsvendor_trial_equals_a_hand_run_trainer():
+    """The drop-in trial on the newsvendor: the paper's advantage estimator (the env can be
+    reset to a state), evaluated with the yardstick; the same trainer stepped by hand and
+    evaluated once at the end gives the same numbers (the loop's evaluations leave the
+    training streams alone)."""
+    from netpg_torchrl.runs.comparison import DropinNetPGDriver, nv_dropin_fn
+    from netpg_torchrl.trainers import make_dropin_netpg
+
+    kw = dict(collector="sync", samples_per_run=1, step_rule="plain", alpha0=0.1,
+              policy_kwargs=_LINEAR)  # fmt: skip
+    s = dataclasses.replace(
+        tiny_settings(env_steps=1500), dropin={"newsvendor": {"netpg_dropin": kw}}
+    )
+    res = run_trial(s, "netpg_dropin", "newsvendor", 5)
+    assert res["settings"]["estimator"] == "advantage" and len(res["runs"]) == 2
+    assert "sync, M=1, plain a0=0.1, linear head" in res["settings"]["label"]
+    pts = res["runs"][0]["points"]
+    assert pts[0]["env_steps"] == 0 and res["runs"][0]["stopped_by"] == "env_steps"
+    n_iter = pts[-1]["iteration"]
+    assert n_iter >= 2 and len(pts) == 3  # start, the mid-budget evaluation, the stop
+    b = s.newsvendor
+    tr = make_dropin_netpg(nv_dropin_fn, n_replications=2, gamma=b.gamma, seed=5, verbose=False,
+                           **kw)  # fmt: skip
+    drv = DropinNetPGDriver(tr, nv_dropin_fn, n_replications=2, budget=b)
+    for _ in range(n_iter):
+        drv.train_chunk()
+    values = drv.evaluate()
+    drv.close()
+    for r in range(2):
+        assert res["runs"][r]["points"][-1]["value"] == values[r]
+        assert res["runs"][r]["points"][-1]["env_steps"] == float(drv.steps[r])
+
+
+def test_dropin_queue_trial_counts_each_runs_own_iterations():
+    kw = dict(collector="queue", samples_per_run=2, lanes_per_run=1, step_rule="plain",
+              alpha0=0.1, policy_kwargs=_LINEAR)  # fmt: skip
+    s = dataclasses.replace(tiny_settings(), dropin={"newsvendor": {"netpg_queue": kw}})
+    res = run_trial(s, "netpg_queue", "newsvendor", 0)
+    assert res["settings"]["collector"] == "queue" and "queue, M=2, S=1" in res["settings"]["label"]
+    finals = [run["points"][-1] for run in res["runs"]]
+    assert sum(p["env_steps"] for p in finals) / 2 >= s.newsvendor.env_steps
+    # every run did iterations, each at its own pace; an iteration takes >= M * 2 env steps
+    assert all(p["iteration"] >= 1 for p in finals)
+    assert all(p["env_steps"] >= 2 * 2 * p["iteration"] for p in finals)
+    assert all(math.isfinite(p["value"]) for p in finals)
+
+
+def test_dropin_variant_with_a_cpu_cap_per_run_gets_r_times_the_cap_and_a_mark():
+    kw = dict(collector="sync", samples_per_run=1, step_rule="plain", alpha0=0.1,
+              policy_kwargs=_LINEAR, cpu_cap_per_run=True, label="my label")  # fmt: skip
+    s = dataclasses.replace(
+        tiny_settings(env_steps=10**9, cpu_cap_s=0.5, eval_points=2),
+        dropin={"newsvendor": {"netpg_x": kw}},
+    )
+    res = run_trial(s, "netpg_x", "newsvendor", 0)
+    assert res["settings"]["training_cpu_cap_s"] == 1.0 and res["settings"]["label"] == "my label"
+    pts = res["runs"][0]["points"]
+    assert res["runs"][0]["stopped_by"] == "cpu_cap" and pts[-1]["cpu_s"] >= 1.0
+    marked = [p for p in pts if p.get("cpu_mark") == 0.5]
+    assert len(marked) == 1 and 0.5 <= marked[0]["cpu_s"] < pts[-1]["cpu_s"]
 
 
 def test_fused_driver_counts_steps_and_never_reuses_a_stale_episode():
@@ -277,7 +394,10 @@ def test_trials_are_plain_picklable_calls_and_failures_are_recorded():
     s = tiny_settings()
     again = pickle.loads(pickle.dumps((s, run_trial_record)))
     assert again[0] == s and again[1] is run_trial_record
+    # within a kind, the longest drop-in variant first (netpg_queue: 2x the env steps, R x CPU)
     assert plan_trials(s) == [("netpg", "newsvendor", 0), ("ind", "newsvendor", 0),
+                              ("netpg_queue", "newsvendor", 0), ("netpg_lb", "newsvendor", 0),
+                              ("netpg_dropin", "newsvendor", 0),
                               ("ippo", "newsvendor", 0), ("ippo", "newsvendor", 1),
                               ("mappo", "newsvendor", 0), ("mappo", "newsvendor", 1),
                               ("refs", "newsvendor", 0)]  # fmt: skip
@@ -290,6 +410,9 @@ def test_trials_are_plain_picklable_calls_and_failures_are_recorded():
         trial_kind("ind", "balance")
     with pytest.raises(ValueError, match="env must be 'newsvendor' or 'balance'"):
         trial_kind("netpg", "cartpole")
+    assert trial_kind("netpg_queue", "balance") == trial_kind("netpg", "balance") == "dropin"
+    rec = run_trial_record(s, "netpg_bogus", "newsvendor", 0)
+    assert rec["kind"] == "dropin" and "settings.dropin['newsvendor'] has" in rec["error"]
     rec = run_trial_record(s, "ind", "balance", 0)
     assert rec["kind"] is None and "is not run on" in rec["error"] and rec["job"] == "balance/ind"
     refs = run_trial_record(s, "refs", "newsvendor", 0)
@@ -354,6 +477,57 @@ def test_aggregate_groups_trials_and_reports_errors_and_missing_algorithms():
     assert env["errors"] == [{"job": "newsvendor/mappo/seed0", "error": "boom", "traceback": "tb"}]
     assert "mappo missing on newsvendor: boom" in env["todo"]
     assert "netpg missing on newsvendor" in env["todo"]
+
+
+def _algo(curve_values, steps, cpu=None, label="x"):
+    cpu = cpu or steps
+    pts = [{"env_steps": x, "wall_s": c, "cpu_s": c, "value": v, "iteration": i}
+           for i, (v, x, c) in enumerate(zip(curve_values, steps, cpu, strict=True))]  # fmt: skip
+    runs = [{"seed": k, "points": pts, "stopped_by": "env_steps"} for k in range(2)]
+    return summarize_algo(runs, [{"job_s": 0.0, "settings": {"label": label}}], "x")
+
+
+def test_newsvendor_target_compares_steps_to_the_optimum_with_twice_ippos():
+    from netpg_torchrl.runs.comparison import targets
+
+    refs = {"optimal": {"mean": -0.2}, "random": {"mean": -1.2}}  # threshold -0.21
+    env = {"references": refs, "algorithms": {
+        "ippo": _algo([-1.2, -0.5, -0.205], [0, 50, 100]),
+        "netpg_a": _algo([-1.2, -0.3, -0.25, -0.209], [0, 100, 150, 200]),
+        "netpg_b": _algo([-1.2, -0.22, -0.215], [0, 100, 300]),
+    }}  # fmt: skip
+    t = targets("newsvendor", env)
+    assert t["threshold"] == pytest.approx(-0.21) and t["ippo_env_steps"] == 100
+    assert t["best_netpg"] == "netpg_a" and t["met"] is True
+    assert t["algorithms"]["netpg_b"]["mean_curve_reaches_at_env_steps"] is None
+    assert t["algorithms"]["netpg_b"]["best"]["mean"] == pytest.approx(-0.215)
+    # negative control: reaching it only after 2x IPPO's steps misses the target
+    env["algorithms"]["netpg_a"] = _algo([-1.2, -0.3, -0.209], [0, 100, 201])
+    assert targets("newsvendor", env)["met"] is False
+
+
+def test_balance_target_reads_the_gain_at_ippos_cpu_and_at_a_longer_budgets_end():
+    from netpg_torchrl.runs.comparison import targets
+
+    env = {"references": {"random": {"mean": -1.0}},
+           "settings": {"training_cpu_cap_per_run_s": 10.0},
+           "algorithms": {
+               "ippo": _algo([-1.0, 1.0], [0, 100], [0.0, 10.2]),            # gain 2, half 1
+               "netpg": _algo([-1.0, -0.5], [0, 50], [0.0, 10.1]),           # gain 0.5: missed
+               "netpg_q": _algo([-1.0, 0.2, 0.5], [0, 60, 300], [0.0, 10.3, 50.0]),
+           }}  # fmt: skip
+    t = targets("balance", env)
+    assert t["half_ippo_gain"] == pytest.approx(1.0)
+    assert t["algorithms"]["netpg"]["met_at_ippo_cpu"] is False
+    q = t["algorithms"]["netpg_q"]
+    assert q["gain_at_ippo_cpu"]["mean"] == pytest.approx(1.2) and q["cpu_s_at_reading"] == 10.3
+    assert q["gain_at_end"]["mean"] == pytest.approx(1.5) and q["cpu_s_at_end"] == 50.0
+    assert t["met"] is True and t["met_at_end"] is True
+    assert "gain_at_end" not in t["algorithms"]["netpg"]  # no longer budget of its own
+    # negative control: the same variant a little worse at the cap misses at the cap
+    env["algorithms"]["netpg_q"] = _algo([-1.0, -0.1, 0.5], [0, 60, 300], [0.0, 10.3, 50.0])
+    t = targets("balance", env)
+    assert t["met"] is False and t["met_at_end"] is True
 
 
 def test_jobs_run_on_the_sweeps_runners_in_order_with_errors_recorded(cb, capsys):

@@ -11,6 +11,7 @@ from netpg_torchrl.runs.comparison.envs import (
     NEWSVENDOR,
     BalanceHeuristic,
     balance_fn,
+    nv_dropin_fn,
     nv_eval_fn,
     nv_optimal_value,
     nv_train_fn,
@@ -29,9 +30,12 @@ from netpg_torchrl.runs.comparison.summary import (
     env_settings,
     markdown,
     summarize_algo,
+    targets,
 )
 from netpg_torchrl.runs.comparison.trials import (
     REFERENCES,
+    dropin_kwargs,
+    dropin_label,
     plan_trials,
     ppo_config,
     run_trial,
@@ -57,6 +61,9 @@ __all__ = [
     "checkpoint_due",
     "env_settings",
     "markdown",
+    "dropin_kwargs",
+    "dropin_label",
+    "nv_dropin_fn",
     "nv_eval_fn",
     "nv_evaluate_copies",
     "nv_optimal_value",
@@ -69,6 +76,7 @@ __all__ = [
     "run_trial",
     "run_trial_record",
     "summarize_algo",
+    "targets",
     "trial_kind",
     "trial_name",
 ]

@@ -17,6 +17,7 @@ __all__ = [
     "balance_fn",
     "balance_references",
     "newsvendor_references",
+    "nv_dropin_fn",
     "nv_eval_fn",
     "nv_optimal_value",
     "nv_train_fn",
@@ -40,6 +41,17 @@ def nv_eval_fn(batch_shape: tuple[int, ...] | None = None):
         return NewsvendorEnv(max_steps=None, batch_size=shape, seed=seed, **asdict(NEWSVENDOR))
 
     return fn
+
+
+def nv_dropin_fn(*, batch_size, seed: int) -> NewsvendorEnv:
+    """The drop-in NetPG's newsvendor factory, for training and evaluation alike.
+
+    ``batch_size=`` convention (:func:`~netpg_torchrl.envs.batching.make_batched_env`
+    builds the final ``[R, L]`` batch in one env, which keeps reset-to-state, so the
+    paper's advantage estimator runs); no truncation, as the evaluation env.
+    """
+    return NewsvendorEnv(max_steps=None, batch_size=list(batch_size), seed=seed,
+                         **asdict(NEWSVENDOR))  # fmt: skip
 
 
 def nv_optimal_value(gamma: float, horizon: int) -> float:

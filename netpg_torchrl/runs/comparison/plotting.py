@@ -5,9 +5,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-__all__ = ["ALGO_COLOR", "MIN_SEEDS_FOR_BAND", "feasible_max", "plot_env"]
+from netpg_torchrl.runs.comparison.summary import algo_rank
+
+__all__ = ["ALGO_COLOR", "MIN_SEEDS_FOR_BAND", "algo_color", "feasible_max", "plot_env"]
 
 ALGO_COLOR = {"netpg": "C0", "ind": "C1", "ippo": "C2", "mappo": "C3"}
+#: Colours of the drop-in variants ``netpg_<name>``, in their sorted order.
+_VARIANT_COLORS = ("C4", "C5", "C6", "C8", "C9")
 _REF_STYLE = {"random": ("gray", "--"), "optimal": ("k", ":"), "heuristic": ("purple", "-.")}
 #: Fewer seeds than this: no CI band, the seeds' own curves instead. With 3 seeds the
 #: Student-t half-width is 2.48 s (t_{0.975,2} = 4.30 over sqrt(3)): for a bimodal
@@ -15,9 +19,27 @@ _REF_STYLE = {"random": ("gray", "--"), "optimal": ("k", ":"), "heuristic": ("pu
 MIN_SEEDS_FOR_BAND = 5
 _AXES = (
     ("env_steps", "environment steps per run"),
-    ("wall_s", "training wall-clock per run [s] (evaluation excluded)"),
-    ("cpu_s", "training CPU time per run [s] (1 thread)"),
+    ("wall_s", "training wall-clock per run [s]"),
+    ("cpu_s", "training CPU time per run [s]"),
 )
+
+
+def algo_color(algo: str, algorithms) -> str:
+    """``algo``'s colour: :data:`ALGO_COLOR`, else the next variant colour (sorted names)."""
+    if algo in ALGO_COLOR:
+        return ALGO_COLOR[algo]
+    variants = sorted(a for a in algorithms if a not in ALGO_COLOR)
+    return _VARIANT_COLORS[variants.index(algo) % len(_VARIANT_COLORS)]
+
+
+#: Time axes go logarithmic when the longest run's time is this many times the shortest's.
+LOG_TIME_SPREAD = 8.0
+
+
+def _spread(env: dict, xkey: str) -> float:
+    ends = [r["curve"][-1][xkey] for r in env["algorithms"].values() if r.get("curve")]
+    ends = [x for x in ends if x > 0]
+    return max(ends) / min(ends) if ends else 1.0
 
 
 def feasible_max(env: dict) -> float | None:
@@ -36,13 +58,15 @@ def plot_env(name: str, env: dict, path: Path):
     """
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 
-    fig = Figure(figsize=(17, 5.6), layout="constrained")
+    rows = -(-(len(env["algorithms"]) + len(env["references"])) // 3)  # legend rows
+    fig = Figure(figsize=(17, 5.0 + 0.22 * rows), layout="constrained")
     axes = fig.subplots(1, 3, sharey=True)
     top = feasible_max(env)
     banded, seeds_only = [], []
     for ax, (xkey, xlabel) in zip(axes, _AXES):
-        for algo, res in env["algorithms"].items():
-            col = ALGO_COLOR.get(algo)
+        for algo in sorted(env["algorithms"], key=algo_rank):
+            res = env["algorithms"][algo]
+            col = algo_color(algo, env["algorithms"])
             for run in res.get("runs", []):
                 pts = run["points"]
                 ax.plot(
@@ -74,6 +98,11 @@ def plot_env(name: str, env: dict, path: Path):
             ax.axhline(
                 ref["mean"], color=col, ls=ls, lw=1, label=f"{ref['label']}: {ref['mean']:.3f}"
             )
+        if xkey != "env_steps" and _spread(env, xkey) > LOG_TIME_SPREAD:
+            # one long run would squeeze the others against the axis: log time axis (the
+            # start, at 0 s, is not drawn)
+            ax.set_xscale("log", nonpositive="mask")
+            xlabel += ", log scale"
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
     # y-range: every seed's values and the reference lines
@@ -91,7 +120,10 @@ def plot_env(name: str, env: dict, path: Path):
         axes[0].set_ylim(lo - pad, hi + pad)
     axes[0].set_ylabel("team value (discounted, Monte Carlo)")
     st = env["settings"]
-    note = "thin lines: each seed; thick: the mean over seeds"
+    note = (
+        "times: training only (evaluations excluded), 1 torch thread; NetPG/Ind: the whole "
+        "batched trainer of R runs\nthin lines: each seed; thick: the mean over seeds"
+    )
     if seeds_only:
         note += (
             f"; no CI band with fewer than {MIN_SEEDS_FOR_BAND} seeds (final 95% t-intervals "
@@ -103,6 +135,7 @@ def plot_env(name: str, env: dict, path: Path):
         )
     fig.suptitle(f"{name}: {st['env']}\n{st['eval']}\n{note}", fontsize=9)
     handles, labels = axes[0].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8)
+    ncol = min(len(labels), 3)
+    fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize=8)
     fig.savefig(path, dpi=120)
     return fig

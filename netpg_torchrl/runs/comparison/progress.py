@@ -36,7 +36,9 @@ def checkpoint_due(prog: float, n_done: int, budget: EnvBudget) -> bool:
     return n_done < budget.eval_points and prog >= n_done / (budget.eval_points - 1)
 
 
-def run_on_progress(driver: Driver, budget: EnvBudget) -> tuple[list[list[dict]], str]:
+def run_on_progress(
+    driver: Driver, budget: EnvBudget, *, cpu_marks: tuple[float, ...] = ()
+) -> tuple[list[list[dict]], str]:
     """Train ``driver`` chunk by chunk until its budget; return each run's points and the stop.
 
     Each run's points are ``{"env_steps", "wall_s", "cpu_s", "value", "iteration"}``: one
@@ -44,17 +46,26 @@ def run_on_progress(driver: Driver, budget: EnvBudget) -> tuple[list[list[dict]]
     Progress uses the mean env steps over the driver's runs (they share one clock).
     The clocks run around :meth:`Driver.train_chunk` only. The stop is ``"env_steps"``
     if the step budget was reached, else ``"cpu_cap"``.
+
+    ``cpu_marks``: CPU times [s] at which to evaluate too (after the first chunk whose
+    end passes each mark; the point gets ``"cpu_mark": mark``), e.g. another reading
+    of the CPU budget inside a longer one.
     """
     clock = Clock()
     points: list[list[dict]] = [[] for _ in range(driver.n_runs)]
+    marks = sorted(float(m) for m in cpu_marks)
+    n_marked = 0
 
-    def evaluate() -> None:
+    def evaluate(**extra) -> None:
         values = driver.evaluate()
         iterations = driver.iterations()
         for r in range(driver.n_runs):
             points[r].append({"env_steps": float(driver.steps[r]), "wall_s": clock.wall,
                               "cpu_s": clock.cpu, "value": values[r],
-                              "iteration": iterations[r]})  # fmt: skip
+                              "iteration": iterations[r], **extra})  # fmt: skip
+
+    def n_regular() -> int:
+        return sum("cpu_mark" not in p for p in points[0])
 
     evaluate()
     while True:
@@ -66,5 +77,9 @@ def run_on_progress(driver: Driver, budget: EnvBudget) -> tuple[list[list[dict]]
         if prog >= 1.0:
             evaluate()
             return points, "env_steps" if steps >= budget.env_steps else "cpu_cap"
-        if checkpoint_due(prog, len(points[0]), budget):
+        if n_marked < len(marks) and clock.cpu >= marks[n_marked]:
+            evaluate(cpu_mark=marks[n_marked])
+            while n_marked < len(marks) and clock.cpu >= marks[n_marked]:
+                n_marked += 1
+        elif checkpoint_due(prog, n_regular(), budget):
             evaluate()

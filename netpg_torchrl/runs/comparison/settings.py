@@ -5,7 +5,65 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["ComparisonSettings", "EnvBudget"]
+__all__ = ["COMPARISON_KEYS", "ComparisonSettings", "EnvBudget", "default_dropin"]
+
+#: Keys of a drop-in variant that the comparison reads (not ``make_dropin_netpg``'s).
+COMPARISON_KEYS = ("label", "cpu_cap_per_run", "env_steps_factor")
+
+
+def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
+    """The drop-in NetPG variants of the full run (see ``ComparisonSettings.dropin``).
+
+    Picked by the short pilot (``python benchmarks/compare_baselines.py --pilot-dropin``,
+    ``benchmarks/results/baselines/pilot_dropin.json``: 5 replications, newsvendor 40k
+    env steps or 40 CPU s, balance the 25 CPU s cap).
+
+    Newsvendor (linear head over the env's observation ``[s_i, one_hot(t mod N)]``):
+    ``netpg_dropin`` is the paper's estimator as the paper runs it (synchronous
+    collector, ``M = 1``, plain ``alpha0 / sqrt(t)`` step, ``alpha0 = 0.1`` as the fused
+    NetPG); ``netpg_queue`` the job queue with one lane per run (``M = 1``, ``S = 1``: no
+    idle lane-steps), the pilot's best per env step (-0.57 [-1.03, -0.12] at 25k env steps
+    against the sync -0.65 [-0.95, -0.35] at 40k; larger ``alpha0``, ``M = 4``,
+    ``t1_draws = 4`` and the normalised step were no better), with ``2x`` the env-step budget
+    (the target is "within 2x IPPO's env steps") and the equal-total CPU cap (one lane per
+    run makes it CPU-bound: 40 CPU s per 25k env steps); ``netpg_lb`` the same with the
+    learned state-value baseline instead of the value rollouts (no value lanes; added
+    after the pilot from ``benchmarks/results/estimator_variance/results.md``: on the
+    newsvendor at the initial policy it has 0.22 +- 0.01 of the paper estimator's
+    variance x env steps).
+    Balance: ``netpg_m32``, synchronous ``M = 32`` with the normalised step
+    (``alpha0 = 0.05``), the pilot's least bad (-0.71 [-0.89, -0.54] after 25 CPU s;
+    random -0.60), and ``netpg_queue``, the best queue setting (``M = 32``, ``S = 16``:
+    -0.78 [-1.09, -0.46]); both on the equal-total CPU cap with a reading at 25 CPU s.
+    """
+    linear = {"num_cells": ()}
+    return {
+        "newsvendor": {
+            "netpg_dropin": dict(
+                collector="sync", samples_per_run=1, step_rule="plain", alpha0=0.1,
+                policy_kwargs=linear,
+            ),
+            "netpg_queue": dict(
+                collector="queue", samples_per_run=1, lanes_per_run=1, step_rule="plain",
+                alpha0=0.1, policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb": dict(
+                collector="queue", samples_per_run=1, lanes_per_run=1,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.1,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+        },
+        "balance": {
+            "netpg_m32": dict(
+                collector="sync", samples_per_run=32, step_rule="normalized", alpha0=0.05,
+                cpu_cap_per_run=True,
+            ),
+            "netpg_queue": dict(
+                collector="queue", samples_per_run=32, lanes_per_run=16, step_rule="normalized",
+                alpha0=0.05, cpu_cap_per_run=True,
+            ),
+        },
+    }  # fmt: skip
 
 
 @dataclass
@@ -32,7 +90,7 @@ class EnvBudget:
 class ComparisonSettings:
     """Everything a trial reads; the defaults are the full comparison run."""
 
-    seeds: int = 3
+    seeds: int = 5
     """Seeds per algorithm (NetPG / Ind: replications of one batched engine)."""
     alpha0: dict[str, float] = field(default_factory=lambda: {"netpg": 0.1, "ind": 1.0})
     """Initial step size of NetPG and Ind on newsvendor (the pilot's pick)."""
@@ -73,6 +131,16 @@ class ComparisonSettings:
     )
     """Keyword arguments of ``make_dropin_netpg`` for NetPG on ``balance`` (untuned; the
     paper's plain step and the former truncation treatment, see the comment above)."""
+    dropin: dict[str, dict[str, dict[str, Any]]] = field(default_factory=lambda: default_dropin())
+    """Drop-in NetPG variants per env: ``{env: {name: make_dropin_netpg kwargs}}``.
+
+    Names start with ``netpg_`` (the trial kind ``"dropin"``). Three keys are the
+    comparison's, not the builder's: ``"label"`` (the legend), ``"cpu_cap_per_run"``
+    (``True``: the variant's trainer may use ``seeds x cpu_cap_s`` of CPU, the same total
+    CPU as the ``seeds`` PPO runs; an evaluation is added where it passes ``cpu_cap_s``,
+    the conservative reading, so both readings are in the results) and
+    ``"env_steps_factor"`` (an int ``f``: ``f x`` the env-step budget, e.g. ``2`` to see
+    whether a target of "within 2x IPPO's env steps" is met past the common budget)."""
     quick: bool = False
     """Tiny budgets (the test suite's run)."""
 

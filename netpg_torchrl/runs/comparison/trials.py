@@ -10,6 +10,10 @@ algorithm       env         what runs
 netpg, ind      newsvendor  fused engine, ``settings.seeds`` replications (``seed``
                             seeds the engine)
 netpg           balance     drop-in TorchRL trainer, ``settings.seeds`` replications
+                            (``settings.netpg_balance``, the committed settings)
+netpg_<name>    both        drop-in TorchRL trainer (``make_dropin_netpg``),
+                            ``settings.seeds`` replications, the variant
+                            ``settings.dropin[env][name]``
 ippo, mappo     both        one :class:`PPOTrainer` seeded ``seed``
 refs            both        the reference policies (random, optimum / heuristic)
 ==============  ==========  ========================================================
@@ -19,7 +23,7 @@ from __future__ import annotations
 
 import time
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import torch
 
@@ -30,15 +34,18 @@ from netpg_torchrl.runs.comparison.drivers import DropinNetPGDriver, FusedNetPGD
 from netpg_torchrl.runs.comparison.envs import (
     NEWSVENDOR,
     balance_fn,
+    nv_dropin_fn,
     nv_eval_fn,
     nv_train_fn,
     references,
 )
 from netpg_torchrl.runs.comparison.progress import run_on_progress
-from netpg_torchrl.runs.comparison.settings import ComparisonSettings
+from netpg_torchrl.runs.comparison.settings import COMPARISON_KEYS, ComparisonSettings
 
 __all__ = [
     "REFERENCES",
+    "dropin_kwargs",
+    "dropin_label",
     "plan_trials",
     "ppo_config",
     "run_trial",
@@ -62,12 +69,55 @@ def trial_kind(algorithm: str, env: str) -> str:
         return "ppo"
     if algorithm in ("netpg", "ind") and env == "newsvendor":
         return "fused"
-    if algorithm == "netpg":
+    if algorithm == "netpg" or algorithm.startswith("netpg_"):
         return "dropin"
     raise ValueError(
-        f"algorithm={algorithm!r} is not run on env={env!r}: use 'netpg', 'ippo', 'mappo' or "
-        f"{REFERENCES!r} (and 'ind' on newsvendor)."
+        f"algorithm={algorithm!r} is not run on env={env!r}: use 'netpg', a drop-in variant "
+        f"'netpg_<name>' of settings.dropin, 'ippo', 'mappo' or {REFERENCES!r} (and 'ind' on "
+        "newsvendor)."
     )
+
+
+def dropin_kwargs(settings: ComparisonSettings, algorithm: str, env: str) -> dict:
+    """The drop-in variant's settings (``make_dropin_netpg`` kwargs plus :data:`COMPARISON_KEYS`).
+
+    ``netpg`` on balance is ``settings.netpg_balance`` (the committed settings); a
+    ``netpg_<name>`` is ``settings.dropin[env][name]``.
+    """
+    if algorithm == "netpg" and env == "balance":
+        return dict(settings.netpg_balance)
+    variants = settings.dropin.get(env, {})
+    if algorithm not in variants:
+        raise ValueError(
+            f"algorithm={algorithm!r} is not a drop-in variant on env={env!r}: settings.dropin"
+            f"[{env!r}] has {sorted(variants)}; add it there."
+        )
+    return dict(variants[algorithm])
+
+
+def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
+    """The legend of a drop-in variant: its collector, ``M``, lanes, step rule and ``alpha0``."""
+    if "label" in kw:
+        return str(kw["label"])
+    collector = kw.get("collector", "sync")
+    m = kw.get("samples_per_run", 1)
+    parts = [collector, f"M={m}"]
+    if collector == "queue":
+        parts.append(f"S={kw.get('lanes_per_run') or max(1, m // 4)}")
+    if kw.get("t1_draws", 1) != 1:
+        parts.append(f"D={kw['t1_draws']}")
+    if kw.get("estimator") is not None:
+        parts.append(str(kw["estimator"]).replace("_", " "))
+    parts.append(f"{kw.get('step_rule', 'normalized')} a0={kw.get('alpha0', 'default')}")
+    cells = (kw.get("policy_kwargs") or {}).get("num_cells")
+    if cells is not None:
+        parts.append("linear head" if len(cells) == 0 else f"MLP {'x'.join(map(str, cells))}")
+    if kw.get("cpu_cap_per_run"):
+        parts.append(f"CPU cap x{n_replications}")
+    if kw.get("env_steps_factor", 1) != 1:
+        parts.append(f"steps x{kw['env_steps_factor']}")
+    name = "NetPG drop-in" if algorithm != "netpg" else "NetPG drop-in (committed)"
+    return f"{name} [{algorithm}: {', '.join(parts)}]"
 
 
 def trial_name(algorithm: str, env: str, seed: int) -> str:
@@ -80,13 +130,26 @@ def plan_trials(settings: ComparisonSettings) -> list[tuple[str, str, int]]:
     trials = []
     if "balance" in settings.envs:
         trials.append(("netpg", "balance", 0))
+        trials += [(a, "balance", 0) for a in settings.dropin.get("balance", {})]
         trials += [(a, "balance", k) for a in ("ippo", "mappo") for k in range(settings.seeds)]
         trials.append((REFERENCES, "balance", 0))
     if "newsvendor" in settings.envs:
         trials += [("netpg", "newsvendor", 0), ("ind", "newsvendor", 0)]
+        trials += [(a, "newsvendor", 0) for a in settings.dropin.get("newsvendor", {})]
         trials += [(a, "newsvendor", k) for a in ("ippo", "mappo") for k in range(settings.seeds)]
         trials.append((REFERENCES, "newsvendor", 0))
-    return sorted(trials, key=lambda t: _KIND_ORDER[trial_kind(t[0], t[1])])
+    return sorted(
+        trials, key=lambda t: (_KIND_ORDER[trial_kind(t[0], t[1])], -_weight(settings, *t))
+    )
+
+
+def _weight(settings: ComparisonSettings, algorithm: str, env: str, seed: int) -> int:
+    """A drop-in variant's budget in units of the env's (longest first in the pool), else 1."""
+    variant = settings.dropin.get(env, {}).get(algorithm)
+    if variant is None:
+        return 1
+    per_run = settings.seeds if variant.get("cpu_cap_per_run") else 1
+    return per_run * int(variant.get("env_steps_factor", 1))
 
 
 def ppo_config(overrides: dict, gamma: float, seed: int) -> PPOConfig:
@@ -136,34 +199,63 @@ def _fused_trial(s: ComparisonSettings, algorithm: str, seed: int) -> dict:
     return _result("newsvendor", algorithm, points, stopped, seeds, settings)
 
 
-def _dropin_trial(s: ComparisonSettings, seed: int) -> dict:
-    """NetPG through the drop-in builder on VMAS balance (R = ``s.seeds`` replications)."""
+def _dropin_trial(s: ComparisonSettings, algorithm: str, env: str, seed: int) -> dict:
+    """NetPG through the drop-in builder (R = ``s.seeds`` replications, one trainer).
+
+    The trainer is built by ``make_dropin_netpg`` on the env's factory (newsvendor:
+    :func:`nv_dropin_fn`, reset-to-state, so the paper's advantage estimator; balance:
+    VMAS, learned baseline) and evaluated by :class:`DropinNetPGDriver` with the same
+    factory and the env's yardstick. ``cpu_cap_per_run=True`` gives the trainer
+    ``R x cpu_cap_s`` (the total CPU of ``R`` one-seed runs) and evaluates where it passes
+    ``cpu_cap_s`` too; ``env_steps_factor=f`` gives it ``f x`` the env-step budget (with
+    ``f x`` the evaluation points, so they are as far apart in env steps as the others').
+    """
     from netpg_torchrl.trainers import make_dropin_netpg
 
-    budget = s.balance
-    fn = balance_fn(s.balance_max_steps, s.balance_agents)
+    budget = s.budget(env)
     R = s.seeds
-    kw = dict(s.netpg_balance)
+    kw = dropin_kwargs(s, algorithm, env)
+    label = dropin_label(algorithm, kw, R)
+    per_run = bool(kw.get("cpu_cap_per_run", False))
+    build = {k: v for k, v in kw.items() if k not in COMPARISON_KEYS}
+    fn = nv_dropin_fn if env == "newsvendor" else balance_fn(s.balance_max_steps, s.balance_agents)
     trainer = make_dropin_netpg(fn, n_replications=R, gamma=budget.gamma, seed=seed,
-                                verbose=False, **kw)  # fmt: skip
+                                verbose=False, **build)  # fmt: skip
     driver = DropinNetPGDriver(trainer, fn, n_replications=R, budget=budget)
+    factor = kw.get("env_steps_factor", 1)
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+        raise ValueError(
+            f"env_steps_factor={factor!r} of variant {algorithm!r} must be an int >= 1 (the "
+            "variant's env-step budget in units of the env's)."
+        )
+    run_budget = replace(
+        budget,
+        cpu_cap_s=budget.cpu_cap_s * (R if per_run else 1),
+        env_steps=budget.env_steps * factor,
+        # the same spacing of the evaluations over env steps as the env's other algorithms
+        eval_points=(budget.eval_points - 1) * factor + 1,
+    )
+    marks = (budget.cpu_cap_s,) if per_run else ()
     try:
-        points, stopped = run_on_progress(driver, budget)
+        points, stopped = run_on_progress(driver, run_budget, cpu_marks=marks)
     finally:
         driver.close()
     settings = {
-        "implementation": "make_dropin_netpg (TorchRL pipeline; coupled tanh-Gaussian MLP heads)",
+        "label": label,
+        "implementation": "make_dropin_netpg (TorchRL pipeline; coupled heads from the env's specs)",
         "estimator": trainer.estimator,
         "estimator_reason": trainer.estimator_reason,
         "gamma": budget.gamma,
         "replications_as_seeds": R,
         "engine_seed": seed,
-        "tuned": False,
+        "training_cpu_cap_s": run_budget.cpu_cap_s,
+        "env_step_budget": run_budget.env_steps,
+        "tuned": algorithm != "netpg",
         **{k: (v if isinstance(v, int | float | str) else repr(v)) for k, v in kw.items()},
         "timing": "wall/CPU time of the whole batched trainer (R runs at once)",
     }
     seeds = [f"replication {r}" for r in range(R)]
-    return _result("balance", "netpg", points, stopped, seeds, settings)
+    return _result(env, algorithm, points, stopped, seeds, settings)
 
 
 def _ppo_trial(s: ComparisonSettings, algorithm: str, env: str, seed: int) -> dict:
@@ -193,7 +285,7 @@ def run_trial(settings: ComparisonSettings, algorithm: str, env: str, seed: int)
     if kind == "fused":
         return _fused_trial(settings, algorithm, seed)
     if kind == "dropin":
-        return _dropin_trial(settings, seed)
+        return _dropin_trial(settings, algorithm, env, seed)
     if kind == "ppo":
         return _ppo_trial(settings, algorithm, env, seed)
     return {"env": env, "refs": references(settings, env)}
