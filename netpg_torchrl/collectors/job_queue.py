@@ -127,15 +127,11 @@ class JobQueueCollector(TwoHorizonCollector):
         ready_fraction: float = 0.25,
         start_every: int = 4,
     ):
-        if (
-            isinstance(samples_per_run, bool)
-            or not isinstance(samples_per_run, numbers.Integral)
-            or samples_per_run < 1
-        ):
-            raise ValueError(
-                f"samples_per_run={samples_per_run!r} must be an int >= 1 (independent "
-                "two-horizon samples per run and iteration)."
-            )
+        samples_per_run = _positive_int(
+            "samples_per_run",
+            samples_per_run,
+            " (independent two-horizon samples per run and iteration).",
+        )
         if (
             isinstance(ready_fraction, bool)
             or not isinstance(ready_fraction, numbers.Real)
@@ -145,15 +141,11 @@ class JobQueueCollector(TwoHorizonCollector):
                 f"ready_fraction={ready_fraction!r} must be a real in (0, 1]: the share of the "
                 "runs in progress that must be ready before collect() returns (1.0: all)."
             )
-        if (
-            isinstance(start_every, bool)
-            or not isinstance(start_every, numbers.Integral)
-            or start_every < 1
-        ):
-            raise ValueError(
-                f"start_every={start_every!r} must be an int >= 1: jobs start every that many "
-                "steps (1: as soon as a lane is free)."
-            )
+        start_every = _positive_int(
+            "start_every",
+            start_every,
+            ": jobs start every that many steps (1: as soon as a lane is free).",
+        )
         self.samples_per_run = int(samples_per_run)
         self.ready_fraction = float(ready_fraction)
         self.start_every = int(start_every)
@@ -559,6 +551,13 @@ class JobQueueCollector(TwoHorizonCollector):
         if m == 1:
             out = out.squeeze(nr)
         return out
+
+
+def _positive_int(name: str, value, meaning: str) -> int:
+    """``value`` as an int >= 1, or a ``ValueError`` naming ``name`` and what it means."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name}={value!r} must be an int >= 1{meaning}")
+    return int(value)
 
 
 def _put(buffer: TensorDictBase, index, td: TensorDictBase, mask: torch.Tensor, keys=None):
