@@ -207,6 +207,7 @@ class JobQueueCollector(TwoHorizonCollector):
         self.lane_acc = zl + self.n_runs * m * w  # the lane's row of acc (the dummy when idle)
         self._pow = torch.ones(1, dtype=dtype, device=dev)  # gamma^(k/2), k < len - 1; then 0
         self.fresh = torch.ones(*rep, s, dtype=torch.bool, device=dev)
+        self._ended = torch.zeros(*rep, s, dtype=torch.bool, device=dev)  # done, not yet reset
         self.t1 = torch.zeros(*rep, m, dtype=torch.int64, device=dev)
         self.t2 = torch.zeros(*rep, m, w, dtype=torch.int64, device=dev)
         self.pending = torch.zeros(*rep, m * w, dtype=torch.bool, device=dev)
@@ -311,25 +312,21 @@ class JobQueueCollector(TwoHorizonCollector):
 
         The lanes to reset are flagged ``done`` and TorchRL's ``maybe_reset`` resets
         them (a fresh initial state, never a saved one), whatever the env's done keys.
+        The lanes whose episode ended are :attr:`_ended`, kept from the last step's
+        ``terminated`` / ``truncated`` flags (no second read of the done keys).
         """
+        done = self._ended | mask
+        if not bool(done.any()):
+            return td
         if bool(mask.any()):
             td = td.clone(False)
             for key in self._done_keys:
                 flag = td.get(key)
                 td.set(key, flag | mask.view(*mask.shape, *([1] * (flag.ndim - mask.ndim))))
-        done = self._lane_done(td)
-        if not bool(done.any()):
-            return td
         td = self.env.maybe_reset(td)
         self.fresh |= done
+        self._ended = torch.zeros_like(done)
         return td
-
-    def _lane_done(self, td: TensorDictBase) -> torch.Tensor:
-        """``[*R, S]``: the lanes whose ``done`` flag (any of the env's) is set."""
-        out = torch.zeros(td.batch_size, dtype=torch.bool, device=td.device)
-        for key in self._done_keys:
-            out |= td.get(key).reshape(*td.batch_size, -1).any(-1)
-        return out
 
     def _restore(
         self, td: TensorDictBase, value: torch.Tensor, cont: torch.Tensor
@@ -449,6 +446,8 @@ class JobQueueCollector(TwoHorizonCollector):
             self.lane_k = k1
             self._busy += busy.sum()
             td = step_mdp_(td)
+            # the lanes flagged done now (a continued truncation is restored below)
+            self._ended = term | (trunc & ~continued)
             if bool(continued.any()):
                 td = self._restore(td, none, continued)
         # every lane of a run in progress counts, working or not; the others are idle
