@@ -195,6 +195,55 @@ def test_lane_step_bookkeeping_and_inactive_runs():
     assert 0 < col.busy_lane_steps <= col.lane_steps - col.idle_lane_steps
 
 
+def _slow_priority_order(t1: list[int], t2: list[list[int]]) -> list[int]:
+    """The job order of ``_priorities`` by hand: value jobs by length, then main jobs by
+    critical path, longest first, ties in job-id order (job id = sample * W + window)."""
+    w = len(t2[0])
+    jobs = []
+    for m, (a, b) in enumerate(zip(t1, t2)):
+        crit = a + 1 + max([b[0]] + [x + 1 for x in b[1:]])
+        jobs.append((1, -crit, m * w))
+        jobs += [(0, -(b[v] + 1), m * w + v) for v in range(1, w)]
+    return [j for *_, j in sorted(jobs)]
+
+
+@pytest.mark.parametrize("w", [1, 2, 3])
+def test_priorities_match_the_slow_longest_first_order(w):
+    from netpg_torchrl.collectors.job_queue import _priorities
+
+    g = _gen(w)
+    t1 = torch.randint(0, 6, (7, 5), generator=g)
+    t2 = torch.randint(0, 6, (7, 5, w), generator=g)
+    order = _priorities(t1, t2).argsort(dim=-1, stable=True)
+    for r in range(7):
+        assert order[r].tolist() == _slow_priority_order(t1[r].tolist(), t2[r].tolist())
+
+
+def test_one_lane_runs_its_jobs_longest_first():
+    """With one lane and the q estimator (main jobs only) the lane takes the samples in
+    decreasing ``T1 + T2`` order: the job ids it holds, read every step, follow it."""
+    col = JobQueueCollector(
+        _env("plain", lanes=1, r=3), _policy(3), gamma=GAMMA, estimator="q",
+        samples_per_run=6, generator=_gen(4), ready_fraction=1.0, start_every=1,
+    )  # fmt: skip
+    seen = [[] for _ in range(3)]
+    step = col.env.step
+
+    def spy(td):
+        for r, j in enumerate(col.lane_job[:, 0].tolist()):
+            if j >= 0 and (not seen[r] or seen[r][-1] != j):
+                seen[r].append(j)
+        return step(td)
+
+    col.env.step = spy
+    batch = col.collect()
+    assert batch["ready"].all()
+    for r in range(3):
+        length = (col.t1[r] + col.t2[r, :, 0]).tolist()
+        expected = sorted(range(6), key=lambda m: -length[m])  # stable: ties by sample
+        assert seen[r] == expected
+
+
 def _trainer(r: int = 8, **kw) -> NetPGTrainer:
     policy = _policy(r)
     col = JobQueueCollector(

@@ -13,7 +13,9 @@ engine does (:mod:`netpg_torchrl.fused.queue`):
   (``T2_l + 1`` steps from ``s_T1`` / ``s_{T1+1}``, restored with reset-to-state),
   queued when the main job passes ``T1``;
 * the env has batch ``[*R, S]``: ``S`` lanes per run. A free lane takes its run's
-  next waiting job, value jobs first, so a lane is busy from one job to the next;
+  next waiting job, value jobs first, longest first, then main jobs, longest sample
+  first (:func:`_priorities`), so a lane is busy from one job to the next and few wait
+  for the last job of the iteration;
 * a run is *ready* when all of its jobs are in. :meth:`collect` returns as soon as a
   ``ready_fraction`` of the runs in progress is ready, with the key ``"ready"``
   ``[*R]``; the other runs keep their lanes, jobs and partial sums and go on in the
@@ -166,11 +168,6 @@ class JobQueueCollector(TwoHorizonCollector):
         dev = env.device
         rep, s = self.replication_shape, self.lanes
         self.n_runs = math.prod(rep)
-        m, w = self.samples_per_run, self.windows
-        j = m * w
-        # job id j = m * W + w; value jobs (w > 0) are served before main jobs
-        jid = torch.arange(j, device=dev)
-        self._prio = torch.where(jid % w == 0, j + jid, jid)
         self._done_keys = [k for k in env.done_keys if _as_tuple(k)[-1] == "done"]
         self._run_of_lane = torch.arange(self.n_runs, device=dev).view(*rep, 1).expand(*rep, s)
         self._td: TensorDictBase | None = None
@@ -211,6 +208,7 @@ class JobQueueCollector(TwoHorizonCollector):
         self.t1 = torch.zeros(*rep, m, dtype=torch.int64, device=dev)
         self.t2 = torch.zeros(*rep, m, w, dtype=torch.int64, device=dev)
         self.pending = torch.zeros(*rep, m * w, dtype=torch.bool, device=dev)
+        self.prio = torch.zeros(*rep, m * w, dtype=torch.int64, device=dev)  # see _priorities
         self.done_job = torch.ones(*rep, m * w, dtype=torch.bool, device=dev)
         self.in_progress = torch.zeros(rep, dtype=torch.bool, device=dev)
         self.valid = torch.ones(*rep, m, dtype=torch.bool, device=dev)
@@ -259,6 +257,7 @@ class JobQueueCollector(TwoHorizonCollector):
         self.t2[runs] = sample_geometric(self.gamma**0.5, (n, m, w), generator=g, device=dev)
         is_main = (torch.arange(m * w, device=dev) % w) == 0
         self.pending[runs] = is_main
+        self.prio[runs] = _priorities(self.t1[runs], self.t2[runs])
         self.done_job[runs] = False
         self.valid[runs] = True
         self.cut[runs] = False
@@ -275,8 +274,8 @@ class JobQueueCollector(TwoHorizonCollector):
         if not (bool(self.pending.any()) and bool(free.any())):
             return none, none
         j, w = self.pending.shape[-1], self.windows
-        key = torch.where(self.pending, self._prio, 2 * j)
-        order = key.argsort(-1)  # waiting jobs first, value before main, then by sample
+        key = torch.where(self.pending, self.prio, _NEVER)
+        order = key.argsort(dim=-1, stable=True)  # waiting jobs first, in _priorities' order
         rank = free.cumsum(-1) - 1
         take = free & (rank < self.pending.sum(-1, keepdim=True))
         job = order.gather(-1, rank.clamp(0, j - 1))
@@ -550,6 +549,31 @@ class JobQueueCollector(TwoHorizonCollector):
         if m == 1:
             out = out.squeeze(nr)
         return out
+
+
+def _priorities(t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
+    """Scheduling keys ``[..., M * W]`` (lower first) from the horizons ``[..., M]``, ``[..., M, W]``.
+
+    Value jobs come before main jobs, longest first (``T2_l + 1`` steps); main jobs come
+    by their sample's critical path, longest first: ``T1 + 1 + max(T2_0, T2_l + 1)``,
+    the steps from the main job's start to the end of the sample's last job when its
+    value jobs start as soon as ``s_T1`` is recorded. Longest-processing-time-first is
+    the classic makespan heuristic: the long samples start early and the short ones
+    fill the lanes at the end of the iteration, so fewer lanes wait for the run's last
+    job. The keys are functions of the iteration's horizons, all drawn before any of its
+    jobs runs, so the order changes when a job runs, never which samples are kept.
+    Ties keep the sample order (a stable sort).
+    """
+    w = t2.shape[-1]
+    need = t2 + 1  # steps of value job l (l > 0); for l = 0 the main job's window
+    crit = t1 + 1 + torch.cat([t2[..., :1], need[..., 1:]], -1).amax(-1)  # [..., M]
+    big = 2**40  # above every length (jobs are bounded by max_steps)
+    key = torch.where(
+        torch.arange(w, device=t2.device) == 0,
+        big + (big - 1 - crit).unsqueeze(-1),
+        big - 1 - need,
+    )
+    return key.flatten(-2)
 
 
 def _positive_int(name: str, value, meaning: str) -> int:
