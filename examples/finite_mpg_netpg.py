@@ -196,6 +196,7 @@ def train(args: argparse.Namespace, *, log=print) -> dict:
         return make_dropin_netpg(
             env_fn,
             n_replications=args.replications,
+            collector="sync",  # the calibrated schedule: one synchronous batch per iteration
             samples_per_run=samples,
             estimator=args.estimator,
             gamma=args.gamma,

@@ -97,6 +97,7 @@ def run(name: str, args) -> None:
     trainer = make_dropin_netpg(
         train_fn,
         n_replications=args.replications,
+        collector="sync",  # the settings its README numbers were measured with
         samples_per_run=cfg["samples"],
         gamma=gamma,
         alpha0=alpha0,

@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> None:
     trainer = make_dropin_netpg(
         env_fn,
         n_replications=args.replications,
+        collector="sync",  # the settings its README numbers were measured with
         samples_per_run=args.samples_per_run,
         estimator=None if args.estimator == "auto" else args.estimator,
         gamma=args.gamma,

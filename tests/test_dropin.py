@@ -44,6 +44,7 @@ def test_short_netpg_run_on_a_pettingzoo_env(capsys):
     trainer = make_dropin_netpg(
         _newsvendor_fn,
         n_replications=2,
+        collector="sync",
         gamma=0.6,
         alpha0=0.05,
         policy_kwargs={"num_cells": (8,)},
@@ -77,7 +78,7 @@ def test_short_netpg_run_on_a_pettingzoo_env(capsys):
 
 def test_pettingzoo_env_in_a_serial_env_on_request():
     trainer = make_dropin_netpg(
-        _newsvendor_fn, n_replications=2, batched="serial", verbose=False,
+        _newsvendor_fn, n_replications=2, batched="serial", verbose=False, collector="sync",
         policy_kwargs={"num_cells": (8,)}, baseline_kwargs={"num_cells": (8,)},
     )  # fmt: skip
     env = trainer.collector.env
@@ -113,12 +114,14 @@ def test_estimator_choice_for_restorable_and_plain_envs(capsys):
     finite = _finite_fn(batch_size=(2, 1), seed=0)
     assert choose_estimator(finite)[0] == "advantage"
     trainer = make_dropin_netpg(
-        _finite_fn, n_replications=2, gamma=0.6, policy_kwargs={"num_cells": (4,)}
+        _finite_fn, n_replications=2, gamma=0.6, collector="sync", policy_kwargs={"num_cells": (4,)}
     )
     assert trainer.estimator == "advantage" and trainer.collector.env.batch_size == (2, 2)
     assert "can be reset to a saved state" in capsys.readouterr().out
     trainer.train(2)
-    td = make_dropin_netpg(_finite_fn, n_replications=2, estimator="td", verbose=False)
+    td = make_dropin_netpg(
+        _finite_fn, n_replications=2, estimator="td", collector="sync", verbose=False
+    )
     assert td.collector.env.batch_size == (2, 3)
     with pytest.raises(ValueError, match="cannot be reset to one"):
         make_dropin_netpg(_newsvendor_fn, n_replications=1, estimator="advantage")
@@ -200,7 +203,8 @@ def _nv_fn(batch_size, seed):
 
 
 def _lb_trainer(**kw):
-    kw = {"n_replications": 2, "estimator": "learned_baseline", "seed": 1, "verbose": False, **kw}
+    kw = {"n_replications": 2, "estimator": "learned_baseline", "collector": "sync", "seed": 1,
+          "verbose": False, **kw}  # fmt: skip
     return make_dropin_netpg(_nv_fn, **kw)
 
 
@@ -313,3 +317,29 @@ def test_t1_draws_truncation_and_device_reach_the_collector():
     a = make_dropin_netpg(_finite_fn, **kw).train(2)
     b = make_dropin_netpg(_finite_fn, device="cpu", **kw).train(2)
     assert (a == b).all()
+
+
+def test_defaults_are_the_job_queue_with_its_samples_and_lanes(capsys):
+    from netpg_torchrl.collectors import JobQueueCollector
+    from netpg_torchrl.trainers.dropin import DEFAULT_SAMPLES_PER_RUN
+
+    kw = dict(n_replications=2, gamma=0.6, policy_kwargs={"num_cells": (4,)})
+    trainer = make_dropin_netpg(_finite_fn, **kw)
+    col = trainer.collector
+    assert isinstance(col, JobQueueCollector) and trainer.asynchronous
+    assert col.samples_per_run == DEFAULT_SAMPLES_PER_RUN == 64
+    assert col.env.batch_size == (2, 16)  # lanes_per_run = M // 4
+    out = capsys.readouterr().out
+    assert "collector='queue', samples_per_run=64, lanes_per_run=16 (the builder's defaults" in out
+    history = trainer.train(1)
+    assert history.batch_size == (1, 2) and (trainer.run_iterations == 1).all()
+    # an explicit M keeps the queue and its lanes rule, and is not reported as a default
+    eight = make_dropin_netpg(_finite_fn, samples_per_run=8, **kw)
+    assert eight.collector.samples_per_run == 8 and eight.collector.env.batch_size == (2, 2)
+    assert "samples_per_run=8" not in capsys.readouterr().out
+    # the queue cannot take t1_draws > 1: the default is then the synchronous collector, M = 1
+    draws = make_dropin_netpg(_finite_fn, t1_draws=2, verbose=False, **kw)
+    assert type(draws.collector) is TwoHorizonCollector
+    assert draws.collector.env.batch_size == (2, lanes_for("advantage", 2))
+    sync = make_dropin_netpg(_finite_fn, collector="sync", verbose=False, **kw)
+    assert type(sync.collector) is TwoHorizonCollector and sync.collector.env.batch_size == (2, 2)

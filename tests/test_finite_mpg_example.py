@@ -32,7 +32,8 @@ def _trainer(ex, args, samples):
     from netpg_torchrl.trainers.dropin import make_dropin_netpg
 
     return make_dropin_netpg(
-        ex.make_env_fn(args), n_replications=args.replications, samples_per_run=samples,
+        ex.make_env_fn(args), n_replications=args.replications, collector="sync",
+        samples_per_run=samples,
         estimator="advantage", gamma=args.gamma, alpha0=args.alpha0, beta=args.beta,
         coupled=not args.independent, topology=args.topology, seed=args.seed,
         policy_kwargs={"num_cells": []}, verbose=False,

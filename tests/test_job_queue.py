@@ -368,7 +368,7 @@ def test_bad_layouts_and_options():
     with pytest.raises(ValueError, match=r"t1_draws=2 is not supported with collector='queue'"):
         make_dropin_netpg(_finite_fn, n_replications=2, collector="queue", t1_draws=2)
     with pytest.raises(ValueError, match=r"lanes_per_run= is for collector='queue'"):
-        make_dropin_netpg(_finite_fn, n_replications=2, lanes_per_run=2)
+        make_dropin_netpg(_finite_fn, n_replications=2, collector="sync", lanes_per_run=2)
     with pytest.raises(ValueError, match=r"collector='x' must be 'sync'"):
         make_dropin_netpg(_finite_fn, n_replications=2, collector="x")
 

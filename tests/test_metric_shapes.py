@@ -53,6 +53,7 @@ def test_every_metric_is_per_run_and_env_steps_sums_the_samples(
     trainer = make_dropin_netpg(
         _fn,
         n_replications=R,
+        collector="sync",
         samples_per_run=samples_per_run,
         estimator=estimator,
         baseline_warmup=0,
@@ -77,6 +78,7 @@ def test_baseline_warmup_steps_are_counted_in_the_first_iteration(collected, sam
     trainer = make_dropin_netpg(
         _fn,
         n_replications=R,
+        collector="sync",
         samples_per_run=samples_per_run,
         estimator="learned_baseline",
         baseline_warmup=2,
@@ -97,8 +99,9 @@ def test_baseline_warmup_steps_are_counted_in_the_first_iteration(collected, sam
 
 def test_cut_fraction_reads_cut_and_valid(monkeypatch):
     trainer = make_dropin_netpg(
-        _fn, n_replications=R, samples_per_run=4, policy_kwargs={"num_cells": (8,)}, verbose=False
-    )
+        _fn, n_replications=R, collector="sync", samples_per_run=4,
+        policy_kwargs={"num_cells": (8,)}, verbose=False,
+    )  # fmt: skip
     valid = torch.tensor([[True] * 4, [True, False, True, True], [False, False, True, True]])
     cut = torch.tensor([[False] * 4, [True, False, False, False], [True, False, True, False]])
     collect = trainer.collector.collect
@@ -142,7 +145,7 @@ def _slow_relative_belief_error(copies) -> torch.Tensor:
 
 def test_relative_belief_error_against_its_definition():
     trainer = make_dropin_netpg(
-        _fn, n_replications=R, policy_kwargs={"num_cells": (8,)}, verbose=False
+        _fn, n_replications=R, collector="sync", policy_kwargs={"num_cells": (8,)}, verbose=False
     )
     m = trainer.step()
     expected = _slow_relative_belief_error(trainer.copies.detach())

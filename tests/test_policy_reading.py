@@ -310,7 +310,8 @@ def test_reading_a_dropin_trainer_back_from_its_env_data():
         return FiniteMarkovPotentialGame(n_agents=2, batch_size=batch_size, seed=seed)
 
     trainer = make_dropin_netpg(
-        finite_fn, n_replications=2, samples_per_run=2, estimator="q", verbose=False,
+        finite_fn, n_replications=2, collector="sync", samples_per_run=2, estimator="q",
+        verbose=False,
         policy_kwargs={"num_cells": (4,)},
     )  # fmt: skip
     trainer.train(1)

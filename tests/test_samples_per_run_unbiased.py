@@ -70,6 +70,7 @@ def _build(estimator: str, m: int, draws: int, n_runs: int = R):
         trainer = make_dropin_netpg(
             _fn,
             n_replications=n_runs,
+            collector="sync",
             samples_per_run=m,
             estimator=estimator,
             t1_draws=draws,

@@ -34,6 +34,7 @@ def _game_fn(n_agents=3, n_actions=4):
 def _dropin(**kw):
     kw.setdefault("n_replications", R)
     kw.setdefault("verbose", False)
+    kw.setdefault("collector", "sync")  # the calibrated settings: one synchronous batch
     return make_dropin_netpg(_game_fn(), **kw)
 
 

@@ -62,6 +62,7 @@ from netpg_torchrl.trainers.newsvendor import check_count, check_device, seed_st
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
 __all__ = [
+    "DEFAULT_SAMPLES_PER_RUN",
     "DropinEstimator",
     "choose_estimator",
     "evaluate_runs",
@@ -71,6 +72,16 @@ __all__ = [
 ]
 
 DropinEstimator = Literal["q", "advantage", "td", "learned_baseline"]
+
+#: ``samples_per_run`` of the job-queue default, with ``lanes_per_run = 64 // 4 = 16``.
+#: Chosen for the speed targets of issue 12 (``python benchmarks/job_queue.py``, R = 4
+#: runs, 1 torch thread, against TorchRL IPPO on the same env, see its results.json and
+#: the README's job-queue table): at ``M / lanes = 4`` the longest-first queue keeps
+#: 90-94% of the lane-steps at work on VMAS balance and navigation and on the PettingZoo
+#: newsvendor, and 16 lanes per run are enough for VMAS, whose step costs about the same
+#: for 32 envs as for 256. Fewer samples per lane leave more lanes idle at the end of an
+#: iteration; fewer lanes make a VMAS step as dear for fewer used lane-steps.
+DEFAULT_SAMPLES_PER_RUN = 64
 DROPIN_ESTIMATORS: tuple[str, ...] = ("q", "advantage", "td", "learned_baseline")
 
 
@@ -164,7 +175,7 @@ def make_dropin_netpg(
     env_fn: EnvFn,
     *,
     n_replications: int,
-    samples_per_run: int = 1,
+    samples_per_run: int | None = None,
     estimator: DropinEstimator | None = None,
     gamma: float = 0.9,
     alpha0: float | None = None,
@@ -185,7 +196,7 @@ def make_dropin_netpg(
     unbiased_scale: bool = True,
     truncation: Truncation = "auto",
     t1_draws: int = 1,
-    collector: Literal["sync", "queue"] = "sync",
+    collector: Literal["sync", "queue"] | None = None,
     lanes_per_run: int | None = None,
     ready_fraction: float = 0.25,
     device: str = "cpu",
@@ -198,12 +209,13 @@ def make_dropin_netpg(
             see :func:`make_batched_env`.
         n_replications: ``R`` independent runs.
         samples_per_run: ``M`` two-horizon samples per run and iteration, averaged
-            by the loss (``1`` is the paper's Algorithm ``alg_est_PG``). On natively
-            batched envs (VMAS, ``NewsvendorEnv``, the finite games) pass 32:
-            ``benchmarks/estimator_variance.py`` measured 0.08-0.12x the gradient variance
-            per CPU second of ``M = 1`` (i.i.d. samples, one batched step for all), at
-            1.9-2.1x the counted env steps with ``collector="sync"`` (idle lanes; the
-            used env steps do not change).
+            by the loss (``1`` is the paper's Algorithm ``alg_est_PG``). ``None``
+            (default): :data:`DEFAULT_SAMPLES_PER_RUN` (64) with the job queue, ``1``
+            with ``collector="sync"``. The ``M`` samples are i.i.d., so the gradient
+            variance per *used* env step does not depend on ``M``; what ``M`` buys is
+            vectorisation: ``benchmarks/estimator_variance.py`` measured 0.08-0.12x the
+            gradient variance per CPU second of ``M = 1`` on natively batched envs, and
+            fewer, less noisy steps per env step.
         estimator: see the module docstring; ``None`` picks one and prints why.
         gamma: the discount.
         alpha0, beta, step_rule: the step sizes, ``alpha_t = alpha0 / t^beta``. With
@@ -283,17 +295,24 @@ def make_dropin_netpg(
             ``T2`` window read from the same trajectory and its own value lanes
             (unbiased, correlated; ``1`` is the paper's). Not with the learned baseline,
             nor with ``collector="queue"``.
-        collector: ``"sync"`` (default): every run's ``M`` samples in one batch per
-            iteration (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`, env batch
-            ``[R, (M,) L]``: every lane steps until the slowest sample is done).
-            ``"queue"``: the same samples from a job queue on ``lanes_per_run`` lanes per
-            run (env batch ``[R, lanes_per_run]``), each run at its own pace
+        collector: ``"queue"``: a job queue on ``lanes_per_run`` lanes per run (env
+            batch ``[R, lanes_per_run]``), each run at its own pace
             (:class:`~netpg_torchrl.collectors.JobQueueCollector`; the trainer steps the
-            runs whose samples are in): most lane-steps do work, other random draws.
+            runs whose samples are in): most lane-steps do work. ``"sync"``: every
+            run's ``M`` samples in one batch per iteration
+            (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`, env batch
+            ``[R, (M,) L]``: every lane steps until the slowest sample of the batch is
+            done), the paper's loop; its resume from :meth:`NetPGTrainer.state_dict` is
+            bit-identical, the queue's is not (jobs in flight are dropped). ``None``
+            (default): ``"queue"``, or ``"sync"`` with ``t1_draws > 1`` (which the queue
+            does not support). Both compute the same estimator (same distribution of
+            samples, other random draws). ``benchmarks/job_queue.py`` measured the
+            default (``R = 4``, ``M = 64``, 16 lanes per run) against TorchRL IPPO on
+            the same env: see :data:`DEFAULT_SAMPLES_PER_RUN`.
         lanes_per_run: env lanes per run for ``collector="queue"``; default
-            ``max(1, samples_per_run // 4)`` (a run's jobs queue on them, so its lanes
-            rarely wait for its slowest sample; more lanes per run finish an iteration
-            in fewer steps, with more idle lane-steps).
+            ``max(1, samples_per_run // 4)`` (a run's jobs queue on them, longest first,
+            so its lanes rarely wait for its slowest sample; more lanes per run finish an
+            iteration in fewer steps, with more idle lane-steps).
         ready_fraction: ``collector="queue"``: a collect returns once this share of the
             runs in progress is ready (see :class:`~netpg_torchrl.collectors.JobQueueCollector`).
         device: where the env, the policy, the baseline and the action / horizon
@@ -317,6 +336,13 @@ def make_dropin_netpg(
     """
     check_env_fn(env_fn)
     n_replications = check_count(n_replications, "n_replications")
+    defaults = []
+    if collector is None:
+        collector = "queue" if t1_draws == 1 else "sync"
+        defaults.append(f"collector={collector!r}")
+    if samples_per_run is None:
+        samples_per_run = DEFAULT_SAMPLES_PER_RUN if collector == "queue" else 1
+        defaults.append(f"samples_per_run={samples_per_run}")
     samples_per_run = check_count(samples_per_run, "samples_per_run")
     if batched not in BATCHED_MODES:
         raise ValueError(
@@ -358,11 +384,10 @@ def make_dropin_netpg(
     if lanes_per_run is not None and not queue:
         raise ValueError("lanes_per_run= is for collector='queue' (the sync lanes are fixed).")
     if queue:
-        lanes_per_run = (
-            max(1, samples_per_run // 4)
-            if lanes_per_run is None
-            else check_count(lanes_per_run, "lanes_per_run")
-        )
+        if lanes_per_run is None:
+            lanes_per_run = max(1, samples_per_run // 4)
+            defaults.append(f"lanes_per_run={lanes_per_run}")
+        lanes_per_run = check_count(lanes_per_run, "lanes_per_run")
         runs = (n_replications,)
     else:
         runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)
@@ -388,6 +413,11 @@ def make_dropin_netpg(
         )
     if verbose:
         print(f"[netpg] estimator={chosen!r}: {reason}.")
+        if defaults:
+            print(
+                f"[netpg] {', '.join(defaults)} (the builder's defaults; pass "
+                "collector='sync', samples_per_run=1 for the paper's one-sample loop)."
+            )
     if device.type != "cpu":
         env = env.to(device)
 
