@@ -82,6 +82,7 @@ def test_resume_restores_a_learned_baseline(tmp_path):
             lambda batch_size, seed: NewsvendorEnv(n_agents=3, batch_size=batch_size, seed=seed),
             n_replications=2,
             estimator="learned_baseline",
+            collector="sync",
             seed=1,
             verbose=False,
         )
@@ -95,6 +96,63 @@ def test_resume_restores_a_learned_baseline(tmp_path):
     second = make()
     second.load_state_dict(load_checkpoint(path)["trainer"])
     _assert_identical(torch.cat([head, _steps(second, 2)], 0), full)
+
+
+class _RandomStartGame:
+    """A finite game whose reset draws each reset lane's start state from the env's ``rng``,
+    one draw per *reset* lane: a partial reset consumes fewer draws than a full one."""
+
+    @staticmethod
+    def make(**kw):
+        from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame
+
+        class Game(FiniteMarkovPotentialGame):
+            def _reset(self, tensordict=None, set_state=False, **kwargs):
+                out = super()._reset(tensordict, set_state=set_state, **kwargs)
+                if set_state:
+                    return out
+                mask = torch.ones(self.batch_size, dtype=torch.bool)
+                if tensordict is not None and "_reset" in tensordict.keys():
+                    mask = tensordict.get("_reset").reshape(self.batch_size)
+                state = out.get("state").clone()
+                u = torch.randint(0, self.n_states, (int(mask.sum()),), generator=self.rng)
+                state[mask] = u
+                return self._obs(state).update(out.exclude(*self._obs(state).keys()))
+
+        return Game(**kw)
+
+
+@pytest.mark.parametrize("estimator", ["advantage", "learned_baseline"])
+def test_job_queue_resume_between_train_calls_is_bit_identical(tmp_path, estimator):
+    """The drop-in default collector (the job queue; here more lanes than main jobs, so some
+    lanes are not reset when an iteration begins): a break between
+    ``train`` calls continues bit-identically, on an env whose resets draw random numbers
+    per reset lane (so a queue that kept its lanes would consume other draws than one
+    restarted by the load)."""
+    from netpg_torchrl.collectors import JobQueueCollector
+    from netpg_torchrl.trainers.dropin import make_dropin_netpg
+
+    def make():
+        return make_dropin_netpg(
+            lambda batch_size, seed: _RandomStartGame.make(
+                n_agents=3, n_states=3, n_actions=2, batch_size=batch_size, seed=seed
+            ),
+            n_replications=3, collector="queue", samples_per_run=2, lanes_per_run=4,
+            estimator=estimator, seed=2,
+            verbose=False,
+        )  # fmt: skip
+
+    ref = make()
+    assert isinstance(ref.collector, JobQueueCollector)
+    full = torch.cat([ref.train(2), ref.train(2)], 0)
+    first = make()
+    head = first.train(2)
+    path = save_checkpoint(
+        tmp_path / CHECKPOINT_NAME, trainer_state=first.state_dict(), metrics=None, config={}
+    )
+    second = make()
+    second.load_state_dict(load_checkpoint(path)["trainer"])
+    _assert_identical(torch.cat([head, second.train(2)], 0), full)
 
 
 def test_same_seed_is_bit_identical_and_seeds_differ():

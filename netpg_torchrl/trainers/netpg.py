@@ -658,8 +658,18 @@ class NetPGTrainer:
         of run ``r`` of the result is that run's ``t``-th iteration of this call, as in
         the synchronous loop; ``callback(step, metrics)`` sees every trainer step, whose
         ``ready`` entry says which runs' rows it holds.
+
+        A call that finds no job in flight (the state after every ``train`` call, and
+        after :meth:`load_state_dict`) restarts the queue on freshly reset lanes, so that
+        training continued from :meth:`state_dict` saved between ``train`` calls is
+        bit-identical to training without the break (the same generator states and the
+        same fresh start on both sides). A break between :meth:`step` calls with jobs in
+        flight is not: the load drops them.
         """
         rep = self.copies.batch_size[:-2]
+        col = self.collector
+        if not (getattr(col, "_buffers_ready", False) and bool(col.in_progress.any())):
+            col.restart()
         start = self.run_iterations.clone()
         target = start + n_iterations
         history = None
