@@ -46,7 +46,7 @@ def test_dropin_snippet_runs():
         _snippet("## Drop-in for TorchRL multi-agent pipelines"),
         {
             "trainer.train(150)": "trainer.train(2)",
-            "n_replications=4, samples_per_run=32": "n_replications=2, samples_per_run=2",
+            "n_replications=4, gamma=0.9": "n_replications=2, samples_per_run=4, gamma=0.9",
             "n_replications=4, episodes_per_run=64": "n_replications=2, episodes_per_run=2",
         },
     )
