@@ -43,6 +43,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--iterations", type=int, default=150, help="training iterations")
     p.add_argument(
+        "--collector",
+        choices=("sync", "queue"),
+        default="sync",
+        help="'sync' (what the README's numbers were measured with) or 'queue', the drop-in "
+        "builder's default (then M // 4 lanes per run; try --samples-per-run 64)",
+    )
+    p.add_argument(
         "--alpha0", type=float, default=0.1, help="initial step size (alpha_t = alpha0 / t^0.5)"
     )
     p.add_argument(
@@ -89,7 +96,7 @@ def main(argv: list[str] | None = None) -> None:
     trainer = make_dropin_netpg(
         env_fn,
         n_replications=args.replications,
-        collector="sync",  # the settings its README numbers were measured with
+        collector=args.collector,
         samples_per_run=args.samples_per_run,
         estimator=None if args.estimator == "auto" else args.estimator,
         gamma=args.gamma,
