@@ -188,6 +188,7 @@ def make_dropin_netpg(
     topology: str = "tv_star",
     period: int = 5,
     weights: str = "equal",
+    consensus_rounds: int = 1,
     seed: int = 0,
     batched: BatchedMode = "auto",
     policy_kwargs: dict[str, Any] | None = None,
@@ -251,6 +252,8 @@ def make_dropin_netpg(
         coupled: ``False`` for independent policies (no beliefs, no consensus).
         group: the agent group (default: the env's only one).
         topology, period, weights: the communication graph and consensus weights.
+        consensus_rounds: rounds of eq. ``eq_local_update`` per iteration (see
+            :class:`NetPGTrainer`; 1, the default, is the paper's).
         seed: derives every random stream (init and beliefs, actions, horizons, baseline
             init) and seeds the env(s) (sub-env k of a stacked env gets seed + k).
         batched: how to stack an unbatched env (:func:`make_batched_env`): ``"auto"``
@@ -487,6 +490,7 @@ def make_dropin_netpg(
         step_rule=step_rule,
         max_grad_norm=max_grad_norm,
         growth_warning=growth_warning,
+        consensus_rounds=consensus_rounds,
     )
     trainer.estimator = chosen
     trainer.estimator_reason = reason

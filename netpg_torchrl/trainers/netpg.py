@@ -132,6 +132,18 @@ class NetPGTrainer:
             ``loss`` subtracts a learned baseline (``subtract_baseline=True``), else ``None``.
         baseline_optimizer: the optimizer of ``loss_baseline`` (default: the baseline's
             :meth:`~netpg_torchrl.objectives.LearnedBaseline.make_optimizer`, Adam).
+        consensus_rounds: rounds ``k >= 1`` of eq. ``eq_local_update`` per iteration
+            (default 1, the paper's); round ``r = 0 .. k-1`` of iteration ``t`` mixes over
+            ``G_{t+r}``. ``k`` rounds in a row are one consensus step over the composed
+            graph (an edge wherever a path of ``k`` steps exists) whose weights are the
+            product of the ``k`` weight matrices: still row-stochastic, the owner's row
+            still pinned (Assumption ``as_com_weights`` (ii)-(iii)), every weight on the
+            composed graph at least ``h^k`` (i), and Assumption ``as_connect`` holds for it
+            whenever it holds for the ``G_t``. So it is Algorithm ``alg_DFP`` on another
+            communication graph, with ``k`` times the messages; it shrinks the belief
+            error (on the complete graph with equal weights by ``(1 - 1/N)^k`` per
+            iteration for a fixed owner), which is what the estimator's unbiasedness for
+            the true gradient needs (exact beliefs).
 
     A collector whose ``postproc`` is a :class:`~netpg_torchrl.objectives.LearnedBaseline`
     (the 0.1 recipe, where it fitted itself inside ``collect()``) is taken over with a
@@ -156,6 +168,7 @@ class NetPGTrainer:
         max_grad_norm: float | None = None,
         growth_warning: float | None = 10.0,
         growth_window: int = 5,
+        consensus_rounds: int = 1,
     ):
         if (
             isinstance(alpha0, bool)
@@ -204,6 +217,15 @@ class NetPGTrainer:
                 f"growth_window={growth_window!r} must be an int >= 2 (iterations over which "
                 "the gradient norm's growth is measured)."
             )
+        if (
+            isinstance(consensus_rounds, bool)
+            or not isinstance(consensus_rounds, numbers.Integral)
+            or consensus_rounds < 1
+        ):
+            raise ValueError(
+                f"consensus_rounds={consensus_rounds!r} must be an int >= 1 (rounds of the belief "
+                "update per iteration; 1 is the paper's)."
+            )
         if baseline_loss is None and baseline_optimizer is not None:
             raise ValueError("baseline_optimizer= needs baseline_loss= (the term it steps).")
         if baseline_loss is not None and not isinstance(baseline_loss, LearnedBaselineLoss):
@@ -213,6 +235,7 @@ class NetPGTrainer:
         self.collector = collector
         self.loss = loss
         self.consensus = consensus
+        self.consensus_rounds = int(consensus_rounds)
         self.copies = loss.policy.copies
         self.optimizer = torch.optim.SGD(self.copies.parameters(), lr=float(alpha0))
         self.scheduler = PolynomialDecay(self.optimizer, beta=beta)
@@ -566,12 +589,16 @@ class NetPGTrainer:
         if self.consensus is not None:
             # NaN/inf is the guard's to report (it names the iteration and the run layer
             # keeps the last checkpoint), so the transform's own check is off here.
-            if self.asynchronous:
-                self.consensus.mix_(
-                    self.copies, step=self.run_iterations, check_finite=False, replications=ready
-                )
-            else:
-                self.consensus.mix_(self.copies, step=self.iteration, check_finite=False)
+            for r in range(self.consensus_rounds):
+                if self.asynchronous:
+                    self.consensus.mix_(
+                        self.copies,
+                        step=self.run_iterations + r,
+                        check_finite=False,
+                        replications=ready,
+                    )
+                else:
+                    self.consensus.mix_(self.copies, step=self.iteration + r, check_finite=False)
         self.iteration += 1
         rep = self.copies.batch_size[:-2]
         if self.asynchronous:
