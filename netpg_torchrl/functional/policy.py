@@ -115,13 +115,58 @@ def own_mellowmax_others(x: torch.Tensor) -> torch.Tensor:
         raise ValueError(
             f"own_mellowmax_others needs x of shape [..., N, N, K] with N >= 2; got {tuple(x.shape)}."
         )
-    eye = torch.eye(n, dtype=torch.bool, device=x.device).unsqueeze(-1)
-    return _mellowmax_without(x, eye, n)
+    return _mellowmax_without(x, _exclusion_masks(n, None, x.shape[-1], x.dtype, x.device), n)
 
 
-def _mellowmax_without(x: torch.Tensor, excluded: torch.Tensor, n: int) -> torch.Tensor:
-    """``log(1/(N-1) sum exp x)`` over dim -2, leaving out the entries where ``excluded``."""
-    return torch.logsumexp(x.masked_fill(excluded, float("-inf")), dim=-2) - math.log(n - 1)
+def _mellowmax_without(x: torch.Tensor, masks: tuple[torch.Tensor, torch.Tensor], n: int):
+    """``log(1/(N-1) sum exp x)`` over dim -2, leaving out the entries that ``masks`` exclude.
+
+    ``torch.logsumexp(x.masked_fill(excluded, -inf), -2)`` computes ``amax``, ``exp(x -
+    amax)``, ``sum``, ``log`` and adds ``amax`` back; this is the same arithmetic on the
+    same values, so for finite ``x`` the result is ``torch.equal`` to it
+    (``tests/test_pipeline_fast.py``), at about two thirds of the cost on the CPU (the
+    acting view on ``[100, 1, 5, 5, 5]``: 198 vs 286 us, one thread, load 5): there ``exp``
+    of the ``-inf`` entries takes ``EXP_FLOOR``'s slow path, and ``masked_fill`` with a
+    broadcast mask is a slow kernel. Here the left-out entries are ``-inf`` only in the
+    max (an additive mask), and in the sum they are ``exp(min(x - amax, 0))`` times an
+    exact 0 (every kept entry is ``<= amax``, so the clamp changes none of them and keeps
+    the left-out ones finite). With ``inf`` or ``NaN`` entries the value follows IEEE
+    arithmetic and may differ from ``torch.logsumexp``'s. Differentiable; the gradient is
+    ``logsumexp``'s mathematically, not bit for bit (the max's paths cancel).
+    """
+    neg, keep = masks
+    m = (x + neg).amax(-2, keepdim=True)
+    m = m.nan_to_num(nan=math.nan, posinf=0.0, neginf=0.0)  # as torch.logsumexp: no inf - inf
+    # m repeated along dim -2 by a cat: the same difference as the broadcast x - m, whose
+    # CPU kernel is slow for this layout (inner blocks of K elements)
+    total = ((x - torch.cat([m] * n, -2)).clamp_max(0.0).exp() * keep).sum(-2)
+    return total.log() + m.squeeze(-2) - math.log(n - 1)
+
+
+_MASKS: dict = {}
+
+
+def _exclusion_masks(n: int, holder: int | None, k: int, dtype, device) -> tuple:
+    """``(-inf where left out else 0, 0 where left out else 1)`` for :func:`_mellowmax_without`.
+
+    ``holder=None``: ``[N_h, N_o, K]``, holder ``i`` leaves out owner ``i`` (the acting
+    view); else ``[N_o, K]``, owner ``holder`` left out. Full ``K`` columns, so that the
+    add and the product with ``x`` broadcast only over its leading dims (contiguous inner
+    blocks, the fast case); built once per layout.
+    """
+    key = (n, holder, k, dtype, str(device))
+    masks = _MASKS.get(key)
+    if masks is None:
+        if holder is None:
+            out = torch.eye(n, dtype=torch.bool, device=device).unsqueeze(-1)
+        else:
+            out = torch.zeros(n, 1, dtype=torch.bool, device=device)
+            out[holder] = True
+        out = out.expand(*out.shape[:-1], k)
+        neg = torch.zeros(out.shape, dtype=dtype, device=device).masked_fill_(out, -math.inf)
+        masks = (neg, (~out).to(dtype))
+        _MASKS[key] = masks
+    return masks
 
 
 def holder_coupled_logits(x: torch.Tensor, holder: int) -> torch.Tensor:
@@ -136,9 +181,8 @@ def holder_coupled_logits(x: torch.Tensor, holder: int) -> torch.Tensor:
             f"holder_coupled_logits needs x of shape [..., N, K] with N >= 2 and 0 <= holder < N; "
             f"got shape {tuple(x.shape)} and holder={holder}."
         )
-    excluded = torch.zeros(n, 1, dtype=torch.bool, device=x.device)
-    excluded[holder] = True
-    return x[..., holder, :] - _mellowmax_without(x, excluded, n)
+    masks = _exclusion_masks(n, holder, x.shape[-1], x.dtype, x.device)
+    return x[..., holder, :] - _mellowmax_without(x, masks, n)
 
 
 def own_coupled_logits(x: torch.Tensor) -> torch.Tensor:
