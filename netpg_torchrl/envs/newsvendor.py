@@ -7,12 +7,14 @@ specs, keys, validation, resets and batching around
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.utils import _update_during_reset
 
 from netpg_torchrl.envs.batching import check_batch_size
 from netpg_torchrl.envs.newsvendor_math import (
@@ -146,6 +148,7 @@ class NewsvendorEnv(EnvBase):
         self.initial_inventory = float(initial_inventory)
         self.max_steps = None if max_steps is None else int(max_steps)
         self.dtype = dtype
+        self._agents_batch = torch.Size((*self.batch_size, self.n_agents))
         self._make_spec()
         self.set_seed(seed)
 
@@ -245,6 +248,15 @@ class NewsvendorEnv(EnvBase):
         return tensordict.update(out)
 
     # ---------------------------------------------------------------- helpers
+    def _in_range(self, x: torch.Tensor, low: float, high: float) -> bool:
+        """``True`` when every entry of ``x`` is in ``[low, high)`` (``NaN`` is not), read with
+        one ``aminmax`` on the CPU: the fast path of the checks. ``False`` off the CPU or
+        for an empty ``x``; then the :meth:`_require` checks run and name the bad values."""
+        if not self._sync_checks or x.numel() == 0:
+            return False
+        lo, hi = torch.aminmax(x)
+        return lo.item() >= low and hi.item() < high
+
     def _require(self, ok: torch.Tensor, message) -> None:
         """Raise ``ValueError(message())`` unless ``ok`` (a bool tensor) is all true.
 
@@ -261,26 +273,39 @@ class NewsvendorEnv(EnvBase):
     def _observe(
         self, inventory: torch.Tensor, phase: torch.Tensor, step_count: torch.Tensor
     ) -> TensorDict:
-        """Observation entries (root and group) from the state."""
+        """Observation entries (root and group) from the state.
+
+        ``("agents", "observation")`` is ``[s_i, one_hot(t mod N)]``: the one-hot rows come
+        from a table indexed by the phase (:meth:`_phase_rows`) and the inventory is written
+        into column 0, the same values as ``cat([s, one_hot(phase)])`` in two kernels. The
+        TensorDicts are built without per-entry validation (``_new_unsafe``): every entry is
+        made here with the declared shape, dtype and device.
+        """
         B, N = self.batch_size, self.n_agents
+        observation = self._phase_rows().index_select(0, phase.reshape(-1)).view(*B, N, 1 + N)
+        observation[..., 0] = inventory
         own = inventory.unsqueeze(-1)  # [*B, N, 1]
-        onehot = torch.nn.functional.one_hot(phase, N).to(self.dtype)  # [*B, N]
-        onehot = onehot.unsqueeze(-2).expand(*B, N, N)
-        observation = torch.cat([own, onehot], dim=-1)
-        return TensorDict(
-            {
-                "agents": TensorDict(
-                    {"observation": observation, "inventory": own},
-                    batch_size=(*B, N),
-                    device=self.device,
-                ),
-                "inventory": inventory,
-                "phase": phase,
-                "step_count": step_count,
-            },
+        agents = TensorDict._new_unsafe(
+            {"observation": observation, "inventory": own},
+            batch_size=self._agents_batch,
+            device=self.device,
+        )
+        return TensorDict._new_unsafe(
+            {"agents": agents, "inventory": inventory, "phase": phase, "step_count": step_count},
             batch_size=B,
             device=self.device,
         )
+
+    def _phase_rows(self) -> torch.Tensor:
+        """``[N, N, 1 + N]``: row ``p`` is every agent's observation at phase ``p`` with ``s = 0``."""
+        rows = self.__dict__.get("_phase_rows_cache")
+        if rows is None or rows.device != self.device:
+            N = self.n_agents
+            onehot = torch.eye(N, dtype=self.dtype, device=self.device)
+            rows = torch.cat([onehot.new_zeros(N, 1), onehot], -1)
+            rows = rows.unsqueeze(-2).expand(N, N, 1 + N).contiguous()
+            self.__dict__["_phase_rows_cache"] = rows
+        return rows
 
     def _initial_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         B, N = self.batch_size, self.n_agents
@@ -322,6 +347,8 @@ class NewsvendorEnv(EnvBase):
                 f"state key 'phase' must be an integer tensor, got dtype {phase.dtype}."
             )
         inventory = inventory.to(self.dtype)
+        if self._in_range(inventory, 0, math.inf) and self._in_range(phase, 0, N):
+            return inventory, phase.to(torch.int64)
         self._require(
             torch.isfinite(inventory),
             lambda detail=True: "state key 'inventory' must be finite, got NaN or inf entries.",
@@ -371,21 +398,44 @@ class NewsvendorEnv(EnvBase):
             # state is absent here and EnvBase.reset merges the kept entries back
             # from the input tensordict.)
             mask = reset_mask.reshape(B)
-            if "inventory" in tensordict.keys():
-                old_inv = tensordict.get("inventory").to(self.dtype)
-                inventory = torch.where(mask.unsqueeze(-1), inventory, old_inv)
-            if "phase" in tensordict.keys():
-                phase = torch.where(mask, phase, tensordict.get("phase").to(torch.int64))
-            if "step_count" in tensordict.keys():
-                old_count = tensordict.get("step_count").to(torch.int64)
-                step_count = torch.where(mask.unsqueeze(-1), step_count, old_count)
+            old_inv = tensordict.get("inventory", None)
+            if old_inv is not None:
+                inventory = torch.where(mask.unsqueeze(-1), inventory, old_inv.to(self.dtype))
+            old_phase = tensordict.get("phase", None)
+            if old_phase is not None:
+                phase = torch.where(mask, phase, old_phase.to(torch.int64))
+            old_count = tensordict.get("step_count", None)
+            if old_count is not None:
+                step_count = torch.where(mask.unsqueeze(-1), step_count, old_count.to(torch.int64))
 
         out = self._observe(inventory, phase, step_count)
-        false = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
-        out.set("done", false.clone())
-        out.set("terminated", false.clone())
-        out.set("truncated", false.clone())
+        leaves = out._tensordict  # declared shapes and dtypes, set without validation
+        for key in ("done", "terminated", "truncated"):
+            leaves[key] = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
         return out
+
+    # ------------------------------------------------------- TorchRL's processing
+    # ``EnvBase.step`` / ``reset`` complete missing done keys from the specs and check the
+    # done flags after a reset (``_complete_done``, ``_reset_check_done``): both are no-ops
+    # for this env, whose ``_step`` and ``_reset`` always write every done key with its
+    # spec's shape (all ``False`` after a reset), and together they cost about as much as
+    # the step's own arithmetic. The merge of a partial reset into the input
+    # (``_update_during_reset``: reset lanes take the reset's entries, the others keep
+    # theirs, entries on one side only are padded with 0) is done leaf by leaf with one
+    # ``torch.where`` each (:func:`_merge_partial_reset`). With ``run_type_checks=True``,
+    # or an input that is not a plain TensorDict of tensors, TorchRL's own code runs.
+    def _step_proc_data(self, next_tensordict_out: TensorDictBase) -> TensorDictBase:
+        if self.run_type_checks:
+            return super()._step_proc_data(next_tensordict_out)
+        return next_tensordict_out
+
+    def _reset_proc_data(self, tensordict, tensordict_reset):
+        if self.run_type_checks or tensordict is None:
+            return super()._reset_proc_data(tensordict, tensordict_reset)
+        merged = _merge_partial_reset(tensordict, tensordict_reset, self.batch_size)
+        if merged is None:
+            return _update_during_reset(tensordict_reset, tensordict, self.reset_keys)
+        return merged
 
     # ------------------------------------------------------------------- step
     def _check_action(self, action: torch.Tensor) -> torch.Tensor:
@@ -406,6 +456,8 @@ class NewsvendorEnv(EnvBase):
                 f"{_ACTION_KEY} must be an integer tensor (int64 slot indices) of shape "
                 f"{list(expected)}, got dtype {action.dtype}."
             )
+        if self._in_range(action, 0, N):
+            return action.to(torch.int64)
         self._require(
             (action >= 0) & (action < N),
             lambda detail=True: (
@@ -427,15 +479,16 @@ class NewsvendorEnv(EnvBase):
                 f"step() needs the action {_ACTION_KEY} of shape {[*B, N]} in the tensordict."
             )
         action = self._check_action(action)
-        missing = [k for k in (*self.state_keys, "step_count") if k not in tensordict.keys()]
-        if missing:
+        inventory = tensordict.get("inventory", None)
+        phase = tensordict.get("phase", None)
+        step_count = tensordict.get("step_count", None)
+        if inventory is None or phase is None or step_count is None:
+            missing = [k for k in (*self.state_keys, "step_count") if k not in tensordict.keys()]
             raise ValueError(
                 f"step() needs the state {missing} in the tensordict (this env is "
                 f"stateless): step from the output of reset() or of a previous step."
             )
-        inventory = tensordict.get("inventory")
-        phase = tensordict.get("phase")
-        step_count = tensordict.get("step_count") + 1
+        step_count = step_count + 1
 
         reward, next_inventory, next_phase = newsvendor_step(
             inventory,
@@ -446,13 +499,57 @@ class NewsvendorEnv(EnvBase):
             inventory_cost=self.inventory_cost,
         )
         out = self._observe(next_inventory, next_phase, step_count)
-        out.set(("agents", "reward"), reward[..., None, None].expand(*B, N, 1).clone())
+        out.get("agents")._tensordict["reward"] = (
+            reward[..., None, None].expand(*B, N, 1).contiguous()
+        )
         terminated = torch.zeros((*B, 1), dtype=torch.bool, device=self.device)
         if self.max_steps is None:
             truncated = torch.zeros_like(terminated)
+            done = torch.zeros_like(terminated)
         else:
             truncated = step_count >= self.max_steps
-        out.set("terminated", terminated)
-        out.set("truncated", truncated)
-        out.set("done", terminated | truncated)
+            done = terminated | truncated
+        # entries of the declared shapes and dtypes, set without validation (_new_unsafe)
+        leaves = out._tensordict
+        leaves["terminated"], leaves["truncated"], leaves["done"] = terminated, truncated, done
         return out
+
+
+def _merge_partial_reset(
+    tensordict: TensorDictBase, tensordict_reset: TensorDictBase, batch_size: torch.Size
+) -> TensorDictBase | None:
+    """TorchRL's ``_update_during_reset`` for a root ``"_reset"`` mask, leaf by leaf.
+
+    The same values as ``tensordict.where(~reset, tensordict_reset, pad=0)`` written
+    into ``tensordict`` (new tensors set under its keys, none written in place), with
+    ``"_reset"`` popped. ``None`` (the caller runs TorchRL's) unless both are plain
+    ``TensorDict`` trees of tensors.
+    """
+    if type(tensordict) is not TensorDict or type(tensordict_reset) is not TensorDict:
+        return None
+    reset = tensordict.get("_reset", None)
+    new = tensordict_reset.exclude("_reset")
+    if reset is None or bool(reset.all()):
+        tensordict.pop("_reset", None)
+        return tensordict.update(new, update_batch_size=True)
+    keys = set(tensordict.keys(True, True)) | set(new.keys(True, True))
+    keys.discard("_reset")
+    leaves = {}
+    for key in keys:
+        old_v, new_v = tensordict.get(key, None), new.get(key, None)
+        if not isinstance(old_v, torch.Tensor | None) or not isinstance(new_v, torch.Tensor | None):
+            return None
+        leaves[key] = (old_v, new_v)
+    mask = reset.reshape(batch_size)
+    tensordict.pop("_reset")
+    for key, (old_v, new_v) in leaves.items():
+        ref = new_v if new_v is not None else old_v
+        cond = mask.view(*mask.shape, *([1] * (ref.ndim - mask.ndim)))
+        if old_v is None:
+            value = torch.where(cond, new_v, torch.tensor(0, dtype=ref.dtype, device=ref.device))
+        elif new_v is None:
+            value = torch.where(cond, torch.tensor(0, dtype=ref.dtype, device=ref.device), old_v)
+        else:
+            value = torch.where(cond, new_v, old_v)
+        tensordict.set(key, value)
+    return tensordict
