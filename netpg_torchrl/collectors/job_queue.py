@@ -68,7 +68,7 @@ from netpg_torchrl.collectors.two_horizon import (
     Truncation,
     TwoHorizonCollector,
     _as_tuple,
-    _where,
+    _where_t,
 )
 
 __all__ = ["JobQueueCollector"]
@@ -170,6 +170,7 @@ class JobQueueCollector(TwoHorizonCollector):
         self.n_runs = math.prod(rep)
         self._done_keys = [k for k in env.done_keys if _as_tuple(k)[-1] == "done"]
         self._run_of_lane = torch.arange(self.n_runs, device=dev).view(*rep, 1).expand(*rep, s)
+        self._run_of_flat_lane = self._run_of_lane.reshape(-1)  # [R * S]
         self._td: TensorDictBase | None = None
         self._buffers_ready = False
 
@@ -334,16 +335,21 @@ class JobQueueCollector(TwoHorizonCollector):
         mask = value | cont
         if not bool(mask.any()):
             return td
-        own = td.select(*self.state_keys)
-        state = own
-        if bool(value.any()):
-            w = self.windows
-            job = self.lane_job.clamp_min(0)
-            sample, window = job // w, (job % w - 1).clamp_min(0)
-            row = (self._run_of_lane * self.samples_per_run + sample).reshape(-1)
-            saved = self.saved_state[row, window.reshape(-1)].reshape(td.batch_size)
-            state = _where(value, saved, own)
-        return self._reset_lanes(td, mask, state)
+        if not bool(value.any()):
+            state = td.select(*self.state_keys)  # the lanes' own states
+            return self._reset_lanes(td, mask, state, merged=True, inplace=True)
+        w = self.windows
+        job = self.lane_job.clamp_min(0)
+        sample, window = job // w, (job % w - 1).clamp_min(0)
+        # flat row of the saved [R' * M, W - 1] states: the lane's sample and value window
+        flat = ((self._run_of_lane * self.samples_per_run + sample) * (w - 1) + window).view(-1)
+        state = {}
+        for key in self.state_keys:
+            saved = self.saved_state.get(key).flatten(0, 1).index_select(0, flat)
+            own = td.get(key)
+            state[key] = _where_t(value, saved.view(own.shape), own)
+        # state is the lanes' own outside `value`: no second merge; td is dropped by the loop
+        return self._reset_lanes(td, mask, state, merged=True, inplace=True)
 
     # --------------------------------------------------------------- collect
     @torch.no_grad()
@@ -401,13 +407,19 @@ class JobQueueCollector(TwoHorizonCollector):
         none = torch.zeros_like(self.fresh)
         ready = self._ready()
         n_ready, t = int(ready.sum()), 0
+        # host-side flags of steps where nothing can happen, each read from a tensor the
+        # loop computes anyway: no lane ended (no reset), none is fresh (no mask to clear)
+        any_ended = bool(self._ended.any())
+        any_fresh = bool(self.fresh.any())
         while n_ready < target:
             main = value = none
             if t % self.start_every == 0:
                 main, value = self._assign()
             # every step: lanes whose episode ended are reset before they step again (envs
             # such as PettingZoo refuse to step a finished episode), with the new main jobs
-            td = self._fresh_reset(td, main & ~self.fresh)
+            if any_ended or main is not none:
+                td = self._fresh_reset(td, main & ~self.fresh if any_fresh else main)
+                any_fresh = True
             if value is not none:
                 self.fresh &= ~value
                 td = self._restore(td, value, none)
@@ -418,37 +430,47 @@ class JobQueueCollector(TwoHorizonCollector):
             if self.saved is None:
                 self._alloc_saved(td)
             td = self.env.step(td)
-            self.fresh.zero_()
+            if any_fresh:
+                self.fresh.zero_()
+                any_fresh = False
             r = self._agent_reward(td)  # [*R, S, N, 1]
             # the hat Q / hat V windows of eq. eq_r_info: k - T1 = 0 .. T2 (main), k = 0 .. T2
             # (idle lanes: T1 = _NEVER, never in a window)
             off = k - self.lane_t1
             in_win = off >= 0
             last = self._pow.shape[0] - 1
-            wt = self._pow[torch.where(in_win, off, last).clamp_max(last)]  # 0 outside
+            wt = self._pow[torch.where(in_win, off, last).clamp_max_(last)]  # 0 outside
             idx = torch.where(in_win, self.lane_acc, dummy).reshape(-1)
             contrib = r * wt.view(*wt.shape, 1, 1)
             self.acc.index_add_(0, idx, contrib.reshape(-1, *r.shape[nr + 1 :]))
             term, trunc = self._lane_end(td)
+            any_ended = bool((term | trunc).any())
             # score inputs, r(s_T1, a_T1), s_T1 and s_{T1+1} of main jobs at T1
-            hit = k == self.lane_rec
-            if bool(hit.any()):
-                self._record_t1(td, hit, r, term, self.lane_job.clamp_min(0))
-            continued = trunc & busy if plan.continue_lanes else none
+            hit = (k == self.lane_rec).reshape(-1).nonzero().squeeze(-1)  # lanes, flat
+            if hit.numel():
+                self._record_t1(td, hit, r, term)
             k1 = k + 1
             complete = k1 >= self.lane_need
-            end = complete | (busy & (term | (trunc & ~continued)))
-            if bool(end.any()):
-                self._end_jobs(end, complete, term, self.lane_job.clamp_min(0), k)
+            end, continued = complete, none
+            if any_ended:
+                continued = trunc & busy if plan.continue_lanes else none
+                end = complete | (busy & (term | (trunc & ~continued)))
+            ended = end.reshape(-1).nonzero().squeeze(-1)  # lanes, flat
+            if ended.numel():
+                self._end_jobs(ended, complete, term, k)
                 ready = self._ready()
                 n_ready = int(ready.sum())
             self.lane_k = k1
             self._busy += busy.sum()
             td = step_mdp_(td)
-            # the lanes flagged done now (a continued truncation is restored below)
-            self._ended = term | (trunc & ~continued)
-            if bool(continued.any()):
-                td = self._restore(td, none, continued)
+            if any_ended:
+                # the lanes flagged done now (a continued truncation is restored below)
+                self._ended = term | (trunc & ~continued)
+                any_ended = bool(self._ended.any())
+                if continued is not none and bool(continued.any()):
+                    td = self._restore(td, none, continued)
+            elif self._ended is not none:
+                self._ended = none
         # every lane of a run in progress counts, working or not; the others are idle
         s = self.lanes
         self.run_steps += self.in_progress * (s * t)
@@ -457,66 +479,59 @@ class JobQueueCollector(TwoHorizonCollector):
         self._td = td
         return ready
 
-    def _record_t1(self, td, hit, r, term, job) -> None:
-        """Save a main job's ``s_T1``, ``a_T1``, ``r(s_T1, a_T1)`` and queue its value jobs."""
-        w, m = self.windows, self.samples_per_run
-        runs = self._run_of_lane[hit]
-        samples = (job // w)[hit]
-        rows = runs * m + samples
-        _put(self.saved, rows, td, hit)
-        self.reward_t1[rows] = r[hit]
+    def _record_t1(self, td, hit, r, term) -> None:
+        """Save a main job's ``s_T1``, ``a_T1``, ``r(s_T1, a_T1)`` and queue its value jobs.
+
+        ``hit``: the flat indices of the lanes at their main job's ``T1`` step.
+        """
+        w, m, nb = self.windows, self.samples_per_run, td.batch_dims
+        rows = self._run_of_flat_lane.index_select(0, hit) * m + (
+            self.lane_job.view(-1).index_select(0, hit) // w
+        )  # the lanes' samples
+        _put(self.saved, rows, td, hit, nb)
+        self.reward_t1.index_copy_(0, rows, r.flatten(0, nb - 1).index_select(0, hit))
         if w == 1:
             return
-        _put(self.saved_state, (rows, 0), td, hit, self.state_keys)
-        pend = self.pending.view(-1, m, w)
-        pend[runs, samples, 1] = True
+        _put(self.saved_state, (rows, 0), td, hit, nb, self.state_keys)
+        first = rows * w  # the sample's main job in the flat [*R * M * W] job buffers
+        self.pending.view(-1).index_fill_(0, first + 1, True)
         if w > 2:
-            _put(self.saved_state, (rows, 1), td.get("next"), hit, self.state_keys)
+            _put(self.saved_state, (rows, 1), td.get("next"), hit, nb, self.state_keys)
             # s_{T1+1} terminal: hat V(s_{T1+1}) = 0 and the TD job is not run
-            alive = ~term[hit]
-            pend[runs, samples, 2] = alive
-            self.done_job.view(-1, m, w)[runs, samples, 2] = ~alive
+            alive = ~term.reshape(-1).index_select(0, hit)
+            self.pending.view(-1).index_copy_(0, first + 2, alive)
+            self.done_job.view(-1).index_copy_(0, first + 2, ~alive)
 
-    def _end_jobs(self, end, complete, term, job, k) -> None:
-        """Free the lanes in ``end``; mark their jobs done and their samples invalid or cut.
+    def _end_jobs(self, ended, complete, term, k) -> None:
+        """Free the lanes ``ended`` (flat indices); mark their jobs done and their samples
+        invalid or cut.
 
-        Written with ``index_fill_`` on flat views, lanes outside ``end`` pointing at a
-        dummy entry: no boolean indexing (it would sync with the host per use).
+        Writes in place through flat views of the ``[*R, S]`` lane and ``[*R, M, W]`` job
+        buffers, indexed by the few lanes that ended (a handful per step).
         """
         w, m = self.windows, self.samples_per_run
-        sample_row = self._run_of_lane * m + job // w  # [*R, S]: the lane's sample
-        n_samples = self.n_runs * m
+        job = self.lane_job.view(-1).index_select(0, ended)
+        run = self._run_of_flat_lane.index_select(0, ended)
+        row = run * m + job // w  # the lane's sample
+        self.done_job.view(-1).index_fill_(0, run * (m * w) + job, True)
         # a main job that ended before its T1 step has no s_T1: invalid, no value jobs
-        early = end & (job % w == 0) & (k < self.lane_t1)
+        t1 = self.lane_t1.view(-1).index_select(0, ended)
+        early = (job % w == 0) & (k.view(-1).index_select(0, ended) < t1)
         # a job cut by a truncation it could not continue (not a termination)
-        lost = end & ~complete & ~term
-        drop = early if self.truncation_plan.naive else early | lost
-
-        def fill(flat: torch.Tensor, where: torch.Tensor, index: torch.Tensor, value) -> None:
-            dummy = flat.shape[0] - 1
-            flat.index_fill_(0, torch.where(where, index, dummy).reshape(-1), value)
-
-        done = torch.cat([self.done_job.reshape(-1), self.done_job.new_zeros(1)])
-        fill(done, end, self._run_of_lane * (m * w) + job, True)
-        valid = torch.cat([self.valid.reshape(-1), self.valid.new_zeros(1)])
-        fill(valid, early, sample_row, False)
-        cut = torch.cat([self.cut.reshape(-1), self.cut.new_zeros(1)])
-        fill(cut, lost, sample_row, True)
-        self.done_job = done[:-1].view_as(self.done_job)
-        self.valid = valid[:-1].view_as(self.valid)
-        self.cut = cut[:-1].view_as(self.cut)
-        if bool(drop.any()):
+        lost = ~(complete.view(-1) | term.view(-1)).index_select(0, ended)
+        flagged = early | lost
+        if bool(flagged.any()):
+            drop = early if self.truncation_plan.naive else flagged
+            self.valid.view(-1).index_fill_(0, row.masked_select(early), False)
+            self.cut.view(-1).index_fill_(0, row.masked_select(lost), True)
             # the sample is not used: its value jobs need not run
-            dropped = torch.zeros(n_samples + 1, dtype=torch.bool, device=job.device)
-            fill(dropped, drop, sample_row, True)
-            dropped = dropped[:-1].view(*self.valid.shape, 1).expand(*self.valid.shape, w)
-            dropped = dropped.reshape(self.pending.shape)
-            self.pending &= ~dropped
-            self.done_job |= dropped
-        self.lane_job = torch.where(end, -1, self.lane_job)
+            dropped = row.masked_select(drop)
+            self.pending.view(-1, w).index_fill_(0, dropped, False)
+            self.done_job.view(-1, w).index_fill_(0, dropped, True)
+        self.lane_job.view(-1).index_fill_(0, ended, -1)
         for name in ("lane_t1", "lane_rec", "lane_need"):
-            setattr(self, name, torch.where(end, _NEVER, getattr(self, name)))
-        self.lane_acc = torch.where(end, self.acc.shape[0] - 1, self.lane_acc)
+            getattr(self, name).view(-1).index_fill_(0, ended, _NEVER)
+        self.lane_acc.view(-1).index_fill_(0, ended, self.acc.shape[0] - 1)
 
     def _output(self, ready: torch.Tensor) -> TensorDictBase:
         rep, m, w = self.replication_shape, self.samples_per_run, self.windows
@@ -583,10 +598,13 @@ def _positive_int(name: str, value, meaning: str) -> int:
     return int(value)
 
 
-def _put(buffer: TensorDictBase, index, td: TensorDictBase, mask: torch.Tensor, keys=None):
-    """``buffer[index] = td[mask]`` leaf by leaf over ``keys`` (default: the buffer's)."""
+def _put(
+    buffer: TensorDictBase, index, td: TensorDictBase, lanes: torch.Tensor, nb: int, keys=None
+):
+    """``buffer[index] = td[lanes]`` leaf by leaf over ``keys`` (default: the buffer's), with
+    ``lanes`` flat indices into ``td``'s ``nb`` batch dims."""
     for key in buffer.keys(True, True) if keys is None else keys:
-        buffer.get(key)[index] = td.get(key)[mask]
+        buffer.get(key)[index] = td.get(key).flatten(0, nb - 1).index_select(0, lanes)
 
 
 def _step_mdp(env: EnvBase, kwargs: dict):

@@ -73,7 +73,7 @@ from collections.abc import Callable
 from typing import Literal
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDictBase, is_tensor_collection
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
@@ -465,12 +465,29 @@ class TwoHorizonCollector:
         return self._reset_lanes(td, mask, main), mask
 
     def _reset_lanes(
-        self, td: TensorDictBase, mask: torch.Tensor, state: TensorDictBase
+        self,
+        td: TensorDictBase,
+        mask: torch.Tensor,
+        state: TensorDictBase,
+        *,
+        merged: bool = False,
+        inplace: bool = False,
     ) -> TensorDictBase:
-        """``env.reset(set_state=True)`` of the ``[*R, L]`` lanes in ``mask`` to ``state``."""
+        """``env.reset(set_state=True)`` of the ``[*R, L]`` lanes in ``mask`` to ``state``.
+
+        ``state``: a TensorDict, or a dict ``{state key: tensor}``. ``merged``: ``state``
+        already holds ``td``'s own state outside ``mask`` (no merge).
+        ``inplace``: the caller drops ``td``, so the state and ``"_reset"`` are set under
+        its own keys, without a shallow copy first (no tensor is written in place either
+        way: TorchRL sets the merged entries as new tensors).
+        """
         # The whole td goes in: torchrl merges a partial reset into it, so lanes
         # that are not reset keep their observations (not zeros).
-        reset_td = td.clone(False).update(_where(mask, state, td.select(*self.state_keys)))
+        if not merged:
+            state = _where(mask, state, td.select(*self.state_keys))
+        reset_td = td if inplace else td.clone(False)
+        for key, value in state.items(True, True) if is_tensor_collection(state) else state.items():
+            reset_td.set(key, value)
         reset_td.set("_reset", mask.unsqueeze(-1))
         return self.env.reset(reset_td, set_state=True)
 
@@ -504,6 +521,11 @@ def _any_flag(td: TensorDictBase, keys: tuple[tuple, ...]) -> torch.Tensor | Non
         flag = td.get(key, None)
         if flag is None:
             continue
-        flag = flag.reshape(*td.batch_size, -1).any(-1)
+        bs = td.batch_size
+        # one bool flag per lane (the usual [*B, 1]) is read as a view; more are OR-ed
+        if flag.dtype == torch.bool and flag.numel() == bs.numel():
+            flag = flag.view(bs)
+        else:
+            flag = flag.reshape(*bs, -1).any(-1)
         out = flag if out is None else out | flag
     return out
