@@ -280,6 +280,18 @@ def test_only_ready_runs_step_and_mix():
     assert torch.allclose(m["alpha"][ready], torch.full((int(ready.sum()),), 0.3))
 
 
+def test_lane_step_counters_run_on_across_train_calls():
+    """Every train() call restarts the queue (no job is in flight between calls); the
+    lane-step counters go on: the env steps of every returned row plus the idle
+    lane-steps add up to all lane-steps computed over both calls."""
+    tr = _trainer()
+    col = tr.collector
+    rows = torch.cat([tr.train(2), tr.train(1)], 0)
+    assert not col.in_flight
+    assert int(rows["env_steps"].sum()) + col.idle_lane_steps == col.lane_steps
+    assert 0 < col.busy_lane_steps <= col.lane_steps
+
+
 def test_train_gives_every_run_its_iterations_by_row():
     tr = _trainer(beta=0.5)
     hist = tr.train(3)

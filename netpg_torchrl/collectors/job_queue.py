@@ -173,6 +173,10 @@ class JobQueueCollector(TwoHorizonCollector):
         self._run_of_flat_lane = self._run_of_lane.reshape(-1)  # [R * S]
         self._td: TensorDictBase | None = None
         self._buffers_ready = False
+        # lane-step counters over the collector's life (kept by restart())
+        self._busy = torch.zeros((), dtype=torch.int64, device=dev)
+        self._steps = torch.zeros((), dtype=torch.int64, device=dev)
+        self._idle = torch.zeros((), dtype=torch.int64, device=dev)
 
     # ------------------------------------------------------------------ layout
     def _check_batch(self, bs: torch.Size, estimator: str) -> None:
@@ -220,9 +224,6 @@ class JobQueueCollector(TwoHorizonCollector):
         self.reward_t1 = torch.zeros(self.n_runs * m, n_agents, 1, dtype=dtype, device=dev)
         self.saved: TensorDictBase | None = None  # [R' * M] score inputs, after the first act
         self.saved_state: TensorDictBase | None = None  # [R' * M, W - 1]
-        self._busy = torch.zeros((), dtype=torch.int64, device=dev)
-        self._steps = torch.zeros((), dtype=torch.int64, device=dev)
-        self._idle = torch.zeros((), dtype=torch.int64, device=dev)
         self._buffers_ready = True
 
     def _alloc_saved(self, td: TensorDictBase) -> None:
@@ -237,15 +238,20 @@ class JobQueueCollector(TwoHorizonCollector):
 
     @property
     def busy_lane_steps(self) -> int:
-        return int(self._busy) if self._buffers_ready else 0
+        return int(self._busy)
 
     @property
     def lane_steps(self) -> int:
-        return int(self._steps) if self._buffers_ready else 0
+        return int(self._steps)
 
     @property
     def idle_lane_steps(self) -> int:
-        return int(self._idle) if self._buffers_ready else 0
+        return int(self._idle)
+
+    @property
+    def in_flight(self) -> bool:
+        """Whether some run's iteration is in progress (jobs queued or running)."""
+        return self._buffers_ready and bool(self.in_progress.any())
 
     # ----------------------------------------------------------------- queue
     def _begin(self, runs: torch.Tensor) -> None:
@@ -383,7 +389,8 @@ class JobQueueCollector(TwoHorizonCollector):
 
     def restart(self) -> None:
         """Drop every job in flight (e.g. after loading other parameters): the next
-        :meth:`collect` starts fresh iterations on freshly reset lanes."""
+        :meth:`collect` starts fresh iterations on freshly reset lanes. The lane-step
+        counters go on counting."""
         self._td = None
         self._buffers_ready = False
 

@@ -694,9 +694,8 @@ class NetPGTrainer:
         flight is not: the load drops them.
         """
         rep = self.copies.batch_size[:-2]
-        col = self.collector
-        if not (getattr(col, "_buffers_ready", False) and bool(col.in_progress.any())):
-            col.restart()
+        if not self.collector.in_flight:
+            self.collector.restart()
         start = self.run_iterations.clone()
         target = start + n_iterations
         history = None
