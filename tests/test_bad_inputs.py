@@ -159,10 +159,10 @@ CASES = [
     ("beta < 1/2 (builder)", lambda: make_newsvendor_netpg(beta=0.25), ValueError, "beta=0.25"),
     ("alpha0 = 0", lambda: NetPGConfig(alpha0=0.0), ValueError, "alpha0=0.0 must be > 0"),
     ("alpha0 < 0 (builder)", lambda: make_newsvendor_netpg(alpha0=-1.0), ValueError, "alpha0=-1.0"),
-    ("replications = 0", lambda: NetPGConfig(n_replications=0), ValueError, "n_replications must be >= 1"),
+    ("replications = 0", lambda: NetPGConfig(n_replications=0), ValueError, "n_replications=0 must be an int >= 1"),
     ("replications = 0 (builder)", lambda: make_newsvendor_netpg(n_replications=0), ValueError, "n_replications=0"),
-    ("one agent", lambda: NetPGConfig(n_agents=1), ValueError, "n_agents must be >= 2"),
-    ("period = 0", lambda: NetPGConfig(period=0), ValueError, "period must be >= 1"),
+    ("one agent", lambda: NetPGConfig(n_agents=1), ValueError, "n_agents=1 must be an int >= 2"),
+    ("period = 0", lambda: NetPGConfig(period=0), ValueError, "period=0 must be an int >= 1"),
     ("graph never connects", _disconnected_sequence, ValueError, "Assumption 1.*steps 0..3 has 2 connected components"),
     ("disconnected static graph", _disconnected_static_graph, ValueError, "Assumption 1"),
     ("env without an agent group", _collect_without_group, KeyError, r"\('agents', 'inventory'\)"),
@@ -198,7 +198,7 @@ CASES = [
     ("dropin batched='threads'", lambda: _dropin(batched="threads"), ValueError, r"batched='threads' must be one of \['serial', 'parallel', 'adapter', 'auto'\]"),
     ("dropin seed=-1", lambda: _dropin(seed=-1), ValueError, r"seed=-1 must lie in \[0, "),
     ("dropin n_replications=2.0", lambda: make_dropin_netpg(_finite_fn, n_replications=2.0), ValueError, "n_replications=2.0 must be an int"),
-    ("dropin samples_per_run=0", lambda: _dropin(samples_per_run=0), ValueError, "samples_per_run=0 must be >= 1"),
+    ("dropin samples_per_run=0", lambda: _dropin(samples_per_run=0), ValueError, "samples_per_run=0 must be an int >= 1"),
     ("batched env batched='threads'", lambda: make_batched_env(_finite_fn, (2, 1), batched="threads"), ValueError, "batched='threads'"),
 ]  # fmt: skip
 TMP_CASES = [

@@ -173,7 +173,7 @@ def test_refusals_name_arguments():
         RandomMarkovPotentialGame(potential="full")
     with pytest.raises(ValueError, match=r"initial_state=5"):
         RandomMarkovPotentialGame(initial_state=5)
-    with pytest.raises(ValueError, match="n_actions must be an int >= 2"):
+    with pytest.raises(ValueError, match="n_actions=1 must be an int >= 2"):
         RandomMarkovPotentialGame(n_actions=1)
 
 

@@ -61,6 +61,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.collectors.horizons import sample_geometric
 from netpg_torchrl.collectors.truncation import raised_time_limits
 from netpg_torchrl.collectors.two_horizon import (
@@ -129,10 +130,11 @@ class JobQueueCollector(TwoHorizonCollector):
         ready_fraction: float = 0.25,
         start_every: int = 4,
     ):
-        samples_per_run = _positive_int(
+        samples_per_run = check_int(
             "samples_per_run",
             samples_per_run,
-            " (independent two-horizon samples per run and iteration).",
+            1,
+            " (independent two-horizon samples per run and iteration)",
         )
         if (
             isinstance(ready_fraction, bool)
@@ -143,10 +145,11 @@ class JobQueueCollector(TwoHorizonCollector):
                 f"ready_fraction={ready_fraction!r} must be a real in (0, 1]: the share of the "
                 "runs in progress that must be ready before collect() returns (1.0: all)."
             )
-        start_every = _positive_int(
+        start_every = check_int(
             "start_every",
             start_every,
-            ": jobs start every that many steps (1: as soon as a lane is free).",
+            1,
+            " (jobs start every that many steps; 1: as soon as a lane is free)",
         )
         self.samples_per_run = int(samples_per_run)
         self.ready_fraction = float(ready_fraction)
@@ -596,13 +599,6 @@ def _priorities(t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
         big - 1 - need,
     )
     return key.flatten(-2)
-
-
-def _positive_int(name: str, value, meaning: str) -> int:
-    """``value`` as an int >= 1, or a ``ValueError`` naming ``name`` and what it means."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-        raise ValueError(f"{name}={value!r} must be an int >= 1{meaning}")
-    return int(value)
 
 
 def _put(

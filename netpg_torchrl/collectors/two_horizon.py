@@ -67,7 +67,6 @@ cut, naming the env's time limit.
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from collections.abc import Callable
 from typing import Literal
@@ -78,6 +77,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import step_mdp
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.collectors.horizons import check_gamma, sample_geometric
 from netpg_torchrl.collectors.state import resolve_state_keys
 from netpg_torchrl.collectors.truncation import (
@@ -109,11 +109,7 @@ def lanes_for(estimator: str, t1_draws: int = 1) -> int:
 
 
 def _check_draws(t1_draws: int) -> int:
-    if isinstance(t1_draws, bool) or not isinstance(t1_draws, numbers.Integral) or t1_draws < 1:
-        raise ValueError(
-            f"t1_draws={t1_draws!r} must be an int >= 1 (1: the paper's single T1 draw)."
-        )
-    return int(t1_draws)
+    return check_int("t1_draws", t1_draws, 1, " (1: the paper's single T1 draw)")
 
 
 class TwoHorizonCollector:

@@ -60,6 +60,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame, joint_actions
 
 __all__ = [
@@ -97,12 +98,6 @@ class MPGTables:
     shaping: torch.Tensor
     dummy: torch.Tensor
     gamma: float
-
-
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
-        raise ValueError(f"{name} must be an int >= {low}, got {name}={value!r}.")
-    return int(value)
 
 
 def check_table_size(
@@ -157,9 +152,9 @@ def random_mpg_tables(
     ``transitions="joint"`` gives a game that is *not* an MPG (for negative controls).
     ``transition_temperature`` scales the logits of ``P`` (larger: closer to deterministic).
     """
-    n = _check_int("n_agents", n_agents, 2)
-    s = _check_int("n_states", n_states, 1)
-    k = _check_int("n_actions", n_actions, 2)
+    n = check_int("n_agents", n_agents, 2)
+    s = check_int("n_states", n_states, 1)
+    k = check_int("n_actions", n_actions, 2)
     check_table_size(n, s, k, max_table_entries)
     if transitions not in ("joint", "state"):
         raise ValueError(
@@ -271,9 +266,9 @@ class RandomMarkovPotentialGame(FiniteMarkovPotentialGame):
                 "so the value of d_i(s, a_-i) (eq_mpot fails). Use transitions='state' for dummy "
                 "terms, or dummy_scale=0 (the shaping terms still make rewards differ)."
             )
-        n = _check_int("n_agents", n_agents, 2)
-        s = _check_int("n_states", n_states, 1)
-        k = _check_int("n_actions", n_actions, 2)
+        n = check_int("n_agents", n_agents, 2)
+        s = check_int("n_states", n_states, 1)
+        k = check_int("n_actions", n_actions, 2)
         check_table_size(n, s, k, max_table_entries)
         if not (isinstance(initial_state, numbers.Integral) and 0 <= initial_state < s):
             raise ValueError(

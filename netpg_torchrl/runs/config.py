@@ -55,6 +55,7 @@ from typing import Any, Literal
 
 import yaml
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.collectors.horizons import check_gamma
 from netpg_torchrl.collectors.two_horizon import ESTIMATORS, Estimator
 from netpg_torchrl.envs.newsvendor_math import NewsvendorParams
@@ -132,11 +133,7 @@ def _check_choice(name: str, value: Any, choices: Sequence[str]) -> None:
 
 
 def _check_int(name: str, value: Any, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}.")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}, got {name}={value}.")
-    return int(value)
+    return check_int(name, value, low)
 
 
 def _check_real(name: str, value: Any) -> float:

@@ -12,6 +12,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.functional.metrics import (
     METRICS,
     TRAINER_METRICS,
@@ -208,24 +209,12 @@ class NetPGTrainer:
                 f"growth_warning={growth_warning!r} must be a finite real > 1 (the growth "
                 "factor of the gradient norm that triggers the warning) or None to turn it off."
             )
-        if (
-            isinstance(growth_window, bool)
-            or not isinstance(growth_window, numbers.Integral)
-            or growth_window < 2
-        ):
-            raise ValueError(
-                f"growth_window={growth_window!r} must be an int >= 2 (iterations over which "
-                "the gradient norm's growth is measured)."
-            )
-        if (
-            isinstance(consensus_rounds, bool)
-            or not isinstance(consensus_rounds, numbers.Integral)
-            or consensus_rounds < 1
-        ):
-            raise ValueError(
-                f"consensus_rounds={consensus_rounds!r} must be an int >= 1 (rounds of the belief "
-                "update per iteration; 1 is the paper's)."
-            )
+        growth_window = check_int(
+            "growth_window", growth_window, 2, " (iterations over which the growth is measured)"
+        )
+        consensus_rounds = check_int(
+            "consensus_rounds", consensus_rounds, 1, " (belief-update rounds per iteration)"
+        )
         if baseline_loss is None and baseline_optimizer is not None:
             raise ValueError("baseline_optimizer= needs baseline_loss= (the term it steps).")
         if baseline_loss is not None and not isinstance(baseline_loss, LearnedBaselineLoss):

@@ -9,6 +9,7 @@ from typing import Literal
 
 import torch
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.two_horizon import Estimator, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.newsvendor import NewsvendorEnv
@@ -57,14 +58,8 @@ def check_seed(seed: int, *, name: str = "seed") -> int:
 
 
 def check_count(value: int, name: str) -> int:
-    """``value`` as an int ``>= 1``, or a ``ValueError`` naming it."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise ValueError(
-            f"{name}={value!r} must be an int >= 1 (got a {type(value).__name__}); e.g. {name}=4."
-        )
-    if value < 1:
-        raise ValueError(f"{name}={value} must be >= 1.")
-    return int(value)
+    """``value`` as an int ``>= 1``, or a ``ValueError`` naming it (:func:`check_int`)."""
+    return check_int(name, value, 1)
 
 
 def seed_streams(
