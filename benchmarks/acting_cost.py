@@ -43,21 +43,13 @@ unless ``--out`` is given). The machine's load average is recorded before and af
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import sys
 import time
 import warnings
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+from _common import ROOT, start_run, write_json  # noqa: E402
 
 from netpg_torchrl.modules import CoupledPolicy  # noqa: E402
 from netpg_torchrl.modules.coupled_categorical import (  # noqa: E402
@@ -285,19 +277,10 @@ def main(argv=None) -> dict:
     p.add_argument("--out", type=Path, default=None, help=f"JSON output (default {OUT})")
     a = p.parse_args(argv)
     q = a.quick
-    torch.set_num_threads(1)
     t_start = time.perf_counter()
-    load_before = os.getloadavg()
-    print(f"load average before: {load_before}")
+    doc = start_run(q)
     import general_path  # benchmarks/general_path.py: the setups, imported, not copied
 
-    doc: dict = {
-        "quick": q,
-        "torch_threads": torch.get_num_threads(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "load_average_before": load_before,
-    }
     calls, blocks = (50, 7) if q else (200, 21)
 
     nv = general_path.build_newsvendor()
@@ -325,7 +308,6 @@ def main(argv=None) -> dict:
     doc["alternative_sampler"] = alternative_sampler(
         nv.policy, nv_td, calls, blocks, 200_000 if q else 20_000_000
     )
-    doc["load_average_after"] = os.getloadavg()
     doc["wall_s"] = time.perf_counter() - t_start
 
     print("\n1. acting per step, CPU (medians of interleaved blocks; ratio = sample-only / full)")
@@ -355,12 +337,8 @@ def main(argv=None) -> dict:
         f"(ratio {r['ratio_one_exp_over_library_coupling_and_draw']:.2f}); "
         f"{r['draws_differing_one_exp']} of {r['draws_compared']} draws differ"
     )
-    print(f"\nload average after: {doc['load_average_after']}; wall {doc['wall_s']:.0f} s")
-    out = a.out if a.out is not None else (None if q else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2) + "\n")
-        print(f"wrote {out}")
+    print(f"\nwall {doc['wall_s']:.0f} s")
+    write_json(a.out if a.out is not None else (None if q else OUT), doc, indent=2)
     return doc
 
 

@@ -22,20 +22,10 @@ Output: ``benchmarks/results/dropin_defaults/results.json``.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
-import sys
 import warnings
 from pathlib import Path
 
-import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
-
+from _common import ROOT, start_run, write_json
 from general_path import pz_newsvendor_fn, vmas_balance_fn  # noqa: E402
 from job_queue import Contender, PPOContender, ippo, race, vmas_navigation_fn  # noqa: E402
 
@@ -113,22 +103,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--envs", default="balance,navigation,pettingzoo")
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    result = start_run(args.quick)
     blocks, warm = (2, 1) if args.quick else (8, 2)
-    load0 = os.getloadavg()
-    result: dict = {"quick": args.quick, "torch_threads": 1, "platform": platform.platform()}
     for env in args.envs.split(","):
         if env not in FACTORIES:
             raise SystemExit(f"--envs: {env!r} is not one of {sorted(FACTORIES)}")
         result[env] = env_race(env, warm, blocks)
-    result["loadavg_before_after"] = [load0, os.getloadavg()]
-    print(f"load average before {load0}, after {os.getloadavg()}")
-    out = args.out or (None if args.quick else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        old = json.loads(out.read_text()) if out.exists() else {}
-        out.write_text(json.dumps({**old, **result}, indent=1))
-        print(f"wrote {out}")
+    write_json(args.out or (None if args.quick else OUT), result, merge=True)
     return result
 
 

@@ -261,6 +261,7 @@ def build(game: Game, option: Option, n_runs: int, seed: int):
         return make_dropin_netpg(
             game.env_fn,
             n_replications=n_runs,
+            collector="sync",  # the [R, M, L] batch whose variance is measured
             samples_per_run=option.samples_per_run,
             estimator=option.estimator,
             t1_draws=option.t1_draws,

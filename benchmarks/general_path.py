@@ -65,23 +65,15 @@ import cProfile
 import functools
 import gc
 import io
-import json
-import os
-import platform
 import pstats
 import statistics
-import sys
 import time
 import warnings
 from collections import defaultdict
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+from _common import ROOT, start_run, write_json  # noqa: E402
 
 import netpg_torchrl.collectors.two_horizon as two_horizon  # noqa: E402
 import netpg_torchrl.trainers.netpg as trainer_mod  # noqa: E402
@@ -121,12 +113,14 @@ def build_dropin(env: str, quick: bool):
         warnings.simplefilter("ignore")
         if env == "balance":
             return make_dropin_netpg(
-                vmas_balance_fn, n_replications=4, samples_per_run=32, seed=0, verbose=False
-            )
+                vmas_balance_fn, n_replications=4, collector="sync", samples_per_run=32, seed=0,
+                verbose=False,
+            )  # fmt: skip
         # examples/pettingzoo_netpg.py's newsvendor settings, a small R x M
         return make_dropin_netpg(
             pz_newsvendor_fn,
             n_replications=2,
+            collector="sync",  # this benchmark measures the synchronous batch
             samples_per_run=8,
             gamma=0.9,
             alpha0=0.1,
@@ -608,19 +602,9 @@ def main(argv=None) -> dict:
     p.add_argument("--top", type=int, default=10, help="cProfile entries printed per setup")
     a = p.parse_args(argv)
     q = a.quick
-    torch.set_num_threads(1)
     t_start = time.perf_counter()
-    load_before = os.getloadavg()
-    print(f"load average before: {load_before}")
+    doc = start_run(q)
     import throughput  # benchmarks/throughput.py: the reference's and the pipeline's timers
-
-    doc: dict = {
-        "quick": q,
-        "torch_threads": torch.get_num_threads(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "load_average_before": load_before,
-    }
 
     # -- 3. pipeline vs sync reference (first: the least disturbed by what follows)
     iters, repeats = (2, 1) if q else (8, 3)
@@ -686,8 +670,6 @@ def main(argv=None) -> dict:
             "target": "<= 1 (per used step)",
         }
 
-    load_after = os.getloadavg()
-    doc["load_average_after"] = load_after
     doc["wall_s"] = time.perf_counter() - t_start
 
     # -- print
@@ -737,13 +719,8 @@ def main(argv=None) -> dict:
     print(f"  {'CPU ms per step':58s} " + " ".join(f"{m:20.0f}" for m in ms))
     for name, prof in doc["profile"].items():
         print_buckets(name, prof, a.top)
-    print(f"\nload average after: {load_after}; wall {doc['wall_s']:.0f} s")
-
-    out = a.out or (None if q else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=2, default=float))
-        print(f"wrote {out}")
+    print(f"\nwall {doc['wall_s']:.0f} s")
+    write_json(a.out or (None if q else OUT), doc, indent=2, default=float)
     return doc
 
 

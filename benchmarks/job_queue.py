@@ -31,22 +31,12 @@ Output: ``benchmarks/results/job_queue/results.json``.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
-import sys
 import time
 import warnings
 from pathlib import Path
 
-import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
-
+from _common import ROOT, start_run, write_json
 from general_path import (  # noqa: E402
     build_ippo,
     capture_batches,
@@ -87,7 +77,9 @@ def build(env: str, collector: str, lanes_per_run: int | None = None):
     """
     from netpg_torchrl.trainers import make_dropin_netpg
 
-    extra = {} if collector == "sync" else {"collector": "queue", "lanes_per_run": lanes_per_run}
+    extra = {"collector": "sync"}
+    if collector != "sync":
+        extra = {"collector": "queue", "lanes_per_run": lanes_per_run}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         if env in ("balance", "navigation"):
@@ -228,10 +220,8 @@ def main(argv=None) -> dict:
         help="comma-separated subset of newsvendor, balance, navigation, pettingzoo",
     )  # fmt: skip
     args = ap.parse_args(argv)
-    torch.set_num_threads(1)
+    result = start_run(args.quick)
     blocks, warm = (2, 1) if args.quick else (8, 2)
-    load0 = os.getloadavg()
-    result: dict = {"quick": args.quick, "torch_threads": 1, "platform": platform.platform()}
 
     envs = args.envs.split(",")
     if "newsvendor" in envs:
@@ -239,14 +229,8 @@ def main(argv=None) -> dict:
     lanes = {"balance": (8, 16, 32), "navigation": (8, 16, 32), "pettingzoo": (8, 16)}
     for env in [e for e in envs if e in lanes]:
         result[env] = dropin_race(env, lanes[env], warm, blocks)
-    result["loadavg_before_after"] = [load0, os.getloadavg()]
-    print(f"load average before {load0}, after {os.getloadavg()}")
-    out = args.out or (None if args.quick else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        old = json.loads(out.read_text()) if out.exists() else {}
-        out.write_text(json.dumps({**old, **result}, indent=1))  # keeps envs not rerun
-        print(f"wrote {out}")
+    # merge: keeps the envs not rerun
+    write_json(args.out or (None if args.quick else OUT), result, merge=True)
     return result
 
 

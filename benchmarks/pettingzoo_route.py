@@ -49,21 +49,13 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
-import os
-import platform
 import statistics
-import sys
 import time
 import warnings
 from pathlib import Path
 
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
-for p in (ROOT, ROOT / "benchmarks", ROOT / "examples"):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+from _common import ROOT, start_run, write_json  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "pettingzoo_route" / "results.json"
 N_AGENTS = 3
@@ -200,6 +192,7 @@ def build_trainer(route: str, R: int, M: int):
         return make_dropin_netpg(
             fn,
             n_replications=R,
+            collector="sync",  # what this benchmark measures: the synchronous batch
             samples_per_run=M,
             gamma=0.9,
             alpha0=0.1,
@@ -295,18 +288,8 @@ def main(argv=None) -> dict:
     p.add_argument("--out", type=Path, default=None, help=f"JSON output (default {OUT})")
     a = p.parse_args(argv)
     q = a.quick
-    torch.set_num_threads(1)
     t_start = time.perf_counter()
-    load_before = os.getloadavg()
-    print(f"load average before: {load_before}")
-    doc: dict = {
-        "quick": q,
-        "torch_threads": torch.get_num_threads(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "load_average_before": load_before,
-    }
+    doc = start_run(q)
     print("\n== 1. env steps/s (wall, median over interleaved repeats; x = ratio vs serial) ==")
     sizes = [8, 32] if q else [8, 32, 128]
     doc["env_steps"] = env_stepping(sizes, repeats=3 if q else 7, budget=128 if q else 512, quick=q)
@@ -342,14 +325,9 @@ def main(argv=None) -> dict:
             f"adapter {ip['netpg_adapter_R2xM8_over_ippo_adapter']:.2f}"
         )
 
-    doc["load_average_after"] = os.getloadavg()
     doc["wall_s"] = time.perf_counter() - t_start
-    print(f"\nload average after: {doc['load_average_after']}; wall {doc['wall_s']:.0f} s")
-    out = a.out if a.out is not None else (None if q else OUT)
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(doc, indent=1))
-        print(f"wrote {out}")
+    print(f"\nwall {doc['wall_s']:.0f} s")
+    write_json(a.out if a.out is not None else (None if q else OUT), doc)
     return doc
 
 
