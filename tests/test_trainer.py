@@ -114,7 +114,7 @@ def test_train_callback_and_global_rng_untouched():
         (dict(alpha0=-1.0), "alpha0=-1.0 must be positive"),
         (dict(beta=1.0), r"beta=1.0 must lie in \[1/2, 1\)"),
         (dict(beta=0.4), r"beta=0.4 must lie in \[1/2, 1\)"),
-        (dict(n_replications=0), "n_replications=0 must be >= 1"),
+        (dict(n_replications=0), "n_replications=0 must be an int >= 1"),
     ],
 )
 def test_factory_errors(kwargs, match):
