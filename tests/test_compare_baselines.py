@@ -73,7 +73,8 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     nv = data["envs"]["newsvendor"]
     assert nv["errors"] == []
     assert set(nv["algorithms"]) == {
-        "netpg", "ind", "ippo", "mappo", "netpg_dropin", "netpg_queue", "netpg_lb"
+        "netpg", "ind", "ippo", "mappo", "netpg_dropin", "netpg_queue", "netpg_lb", "netpg_lb_a03",
+        "netpg_lb_m4", "netpg_lb_m4_a02",
     }  # fmt: skip
     for algo, res in nv["algorithms"].items():
         assert res["n_seeds"] == 2, algo
@@ -103,7 +104,9 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert {"ippo", "mappo"} <= set(bal["algorithms"])
     assert bal["errors"] == [] and {"netpg_queue", "netpg_m32"} <= set(bal["algorithms"])
     assert bal["algorithms"]["netpg_queue"]["settings"]["collector"] == "queue"
-    assert {"netpg", "netpg_m32", "netpg_queue"} == set(bal["targets"]["algorithms"])
+    assert {"netpg", "netpg_m32", "netpg_queue", "netpg_queue_m64"} == set(
+        bal["targets"]["algorithms"]
+    )
     # NetPG on VMAS: either it ran, or a TODO says why it did not
     assert "netpg" in bal["algorithms"] or any("netpg" in t for t in bal["todo"])
     md = (tmp_path / "results.md").read_text()
@@ -122,8 +125,9 @@ def test_quick_run_writes_every_output(cb, tmp_path):
 
 def test_add_runs_one_variant_and_merges_it_into_results_json(cb, tmp_path):
     s = tiny_settings()
-    s.dropin = {"newsvendor": {"netpg_dropin": dict(collector="sync", step_rule="plain",
-                                                    alpha0=0.1, policy_kwargs=_LINEAR)}}  # fmt: skip
+    s.dropin = {"newsvendor": {"netpg_dropin": dict(collector="sync", samples_per_run=1,
+                                                    step_rule="plain", alpha0=0.1,
+                                                    policy_kwargs=_LINEAR)}}  # fmt: skip
     refs = run_trial(s, "refs", "newsvendor", 0)
     envs = aggregate([{**refs, "job_s": 0.0}], s)
     meta = {"command": "x", "total_wall_s": 1.0, "machine": "m", "loadavg_start": "0",
@@ -140,6 +144,38 @@ def test_add_runs_one_variant_and_merges_it_into_results_json(cb, tmp_path):
     assert "NetPG drop-in [netpg_dropin" in (tmp_path / "results.md").read_text()
     with pytest.raises(SystemExit, match="has no env 'balance'"):
         cb.add_variants(tmp_path, s, ["balance/netpg"], "c")
+
+
+def test_add_keeps_the_rows_another_add_wrote_while_it_ran(cb, tmp_path, monkeypatch):
+    """Two ``--add`` processes on one folder: the one that finishes last must not drop the
+    other's row (it merges into results.json as it is when its trial ends)."""
+    s = tiny_settings()
+    refs = run_trial(s, "refs", "newsvendor", 0)
+    meta = {"command": "x", "total_wall_s": 1.0, "machine": "m", "loadavg_start": "0",
+            "loadavg_end": "0", "alpha0_choice": "a", "ppo_overrides": {}}  # fmt: skip
+    cb.write_outputs(tmp_path, aggregate([{**refs, "job_s": 0.0}], s), meta)
+    fake = {"env": "newsvendor", "settings": {"label": "L"}, "job_s": 1.0,
+            "runs": [{"seed": r, "stopped_by": "env_steps",
+                      "points": [{"value": -1.0 + r, "env_steps": 0.0, "wall_s": 0.0,
+                                  "cpu_s": 0.0, "iteration": 0}]} for r in range(2)]}  # fmt: skip
+
+    def trial_while_another_add_writes(settings, algo, env, seed):
+        data = json.loads((tmp_path / "results.json").read_text())
+        data["envs"]["newsvendor"]["algorithms"]["netpg_other"] = summarize_algo(
+            fake["runs"], [fake], "netpg_other"
+        )
+        data["meta"].setdefault("added", []).append({"job": "newsvendor/netpg_other"})
+        (tmp_path / "results.json").write_text(json.dumps(data))
+        return {**fake, "algo": algo, "job": f"{env}/{algo}"}
+
+    monkeypatch.setattr(cb, "run_trial_record", trial_while_another_add_writes)
+    cb.add_variants(tmp_path, s, ["newsvendor/netpg_mine"], "c")
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert {"netpg_other", "netpg_mine"} <= set(data["envs"]["newsvendor"]["algorithms"])
+    assert [a["job"] for a in data["meta"]["added"]] == ["newsvendor/netpg_other",
+                                                        "newsvendor/netpg_mine"]  # fmt: skip
+    with pytest.raises(SystemExit, match="needs at least one"):
+        cb.add_variants(tmp_path, s, [], "c")
 
 
 def test_script_keeps_its_old_names(cb):
@@ -276,6 +312,58 @@ def test_dropin_newsvendor_trial_equals_a_hand_run_trainer():
         assert res["runs"][r]["points"][-1]["env_steps"] == float(drv.steps[r])
 
 
+class _Built(Exception):
+    """Raised by the fake builder once it has recorded its kwargs."""
+
+
+def _all_dropin_variants(cb) -> list[tuple[str, str, ComparisonSettings]]:
+    """Every drop-in variant the comparison can run: the full run's, the quick run's and the
+    pilot's candidates, with the settings that hold it."""
+    full, quick = ComparisonSettings(), cb.quick_settings()
+    pilot = dataclasses.replace(full, dropin=cb.DROPIN_CANDIDATES)
+    out = [("balance", "netpg", s) for s in (full, quick)]
+    for s in (full, quick, pilot):
+        out += [(env, name, s) for env, vs in s.dropin.items() for name in vs]
+    return out
+
+
+def test_every_dropin_variant_pins_the_collector_m_and_lanes(cb, monkeypatch):
+    """The builder's defaults for collector / samples_per_run / lanes_per_run may change:
+    every variant must hand them to make_dropin_netpg explicitly (the queue's lanes too)."""
+    import netpg_torchrl.trainers as trainers
+
+    seen = {}
+
+    def fake_builder(env_fn, **kw):
+        seen.update(kw)
+        raise _Built
+
+    monkeypatch.setattr(trainers, "make_dropin_netpg", fake_builder)
+    variants = _all_dropin_variants(cb)
+    assert len(variants) >= 2 + 9 + 9 + 15
+    for env, name, s in variants:
+        seen.clear()
+        with pytest.raises(_Built):
+            run_trial(s, name, env, 0)
+        assert seen["collector"] in ("sync", "queue"), (env, name)
+        assert isinstance(seen["samples_per_run"], int), (env, name)
+        if seen["collector"] == "queue":
+            assert isinstance(seen["lanes_per_run"], int), (env, name)
+    # an unpinned variant is refused before anything is built, naming what it leaves out
+    s = dataclasses.replace(
+        tiny_settings(),
+        dropin={"newsvendor": {"netpg_a": dict(samples_per_run=1),
+                               "netpg_b": dict(collector="queue", samples_per_run=4)}},
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"'netpg_a' on env='newsvendor' leaves \['collector'\]"):
+        run_trial(s, "netpg_a", "newsvendor", 0)
+    with pytest.raises(ValueError, match=r"'netpg_b' .* leaves \['lanes_per_run'\]"):
+        run_trial(s, "netpg_b", "newsvendor", 0)
+    bal = dataclasses.replace(tiny_settings(), netpg_balance=dict(alpha0=0.1))
+    with pytest.raises(ValueError, match=r"'netpg' on env='balance' leaves \['collector', 'sam"):
+        run_trial(bal, "netpg", "balance", 0)
+
+
 def test_dropin_queue_trial_counts_each_runs_own_iterations():
     kw = dict(collector="queue", samples_per_run=2, lanes_per_run=1, step_rule="plain",
               alpha0=0.1, policy_kwargs=_LINEAR)  # fmt: skip
@@ -397,6 +485,8 @@ def test_trials_are_plain_picklable_calls_and_failures_are_recorded():
     # within a kind, the longest drop-in variant first (netpg_queue: 2x the env steps, R x CPU)
     assert plan_trials(s) == [("netpg", "newsvendor", 0), ("ind", "newsvendor", 0),
                               ("netpg_queue", "newsvendor", 0), ("netpg_lb", "newsvendor", 0),
+                              ("netpg_lb_a03", "newsvendor", 0), ("netpg_lb_m4", "newsvendor", 0),
+                              ("netpg_lb_m4_a02", "newsvendor", 0),
                               ("netpg_dropin", "newsvendor", 0),
                               ("ippo", "newsvendor", 0), ("ippo", "newsvendor", 1),
                               ("mappo", "newsvendor", 0), ("mappo", "newsvendor", 1),
@@ -547,3 +637,41 @@ def test_jobs_run_on_the_sweeps_runners_in_order_with_errors_recorded(cb, capsys
         cb.main(["--help"])
     text = capsys.readouterr().out
     assert "--local" in text and "--address" in text
+
+
+# --------------------------------------------------------------------------- figure
+
+
+def test_newsvendor_figure_zooms_in_on_the_target(tmp_path):
+    """With a reach target the figure gets a fourth panel near the optimum: the threshold,
+    the 2x-IPPO limit, each algorithm's mean curve, y-range optimum - 10% / + 1% of the gap."""
+    from netpg_torchrl.runs.comparison.plotting import plot_env
+
+    runs = [{"seed": s, "stopped_by": "env_steps",
+             "points": [{"env_steps": 1000.0 * k, "wall_s": 1.0 * k, "cpu_s": 0.5 * k,
+                         "value": v + 0.001 * s} for k, v in enumerate((-1.6, -0.3, -0.2))]}
+            for s in range(2)]  # fmt: skip
+    curve = [{"mean": v, "ci_low": v - 0.01, "ci_high": v + 0.01, "env_steps": 1000.0 * k,
+              "wall_s": 1.0 * k, "cpu_s": 0.5 * k} for k, v in enumerate((-1.6, -0.3, -0.2))]  # fmt: skip
+    env = {
+        "settings": {"env": "NewsvendorEnv(...)", "eval": "evaluate_team_value: ..."},
+        "algorithms": {"netpg_x": {"label": "X", "n_seeds": 2, "curve": curve, "runs": runs}},
+        "references": {"random": {"label": "random", "mean": -1.61},
+                       "optimal": {"label": "optimal", "mean": -0.19}},
+        "targets": {"threshold": -0.2041, "optimum": -0.19, "random": -1.61,
+                    "limit_env_steps": 2000.0},
+    }  # fmt: skip
+    fig = plot_env("newsvendor", env, tmp_path / "nv.png")
+    assert len(fig.axes) == 4
+    zoom = fig.axes[3]
+    assert zoom.get_ylim() == pytest.approx((-0.19 - 0.142, -0.19 + 0.0142))
+    ys = {tuple(line.get_ydata()) for line in zoom.get_lines()}
+    assert (-0.2041, -0.2041) in ys and (-1.6, -0.3, -0.2) in ys
+    assert [tuple(line.get_xdata()) for line in zoom.get_lines()].count((2000.0, 2000.0)) == 1
+    (legend,) = fig.legends
+    texts = [t.get_text() for t in legend.get_texts()]
+    assert any(t.startswith("target: mean >= -0.204") for t in texts)
+    assert any("within 2x IPPO's env steps (2,000)" in t for t in texts)
+    # no target (balance): the three panels only
+    del env["targets"]
+    assert len(plot_env("balance", env, tmp_path / "b.png").axes) == 3

@@ -5,10 +5,37 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["COMPARISON_KEYS", "ComparisonSettings", "EnvBudget", "default_dropin"]
+__all__ = [
+    "COMPARISON_KEYS",
+    "PINNED_KEYS",
+    "ComparisonSettings",
+    "EnvBudget",
+    "check_pinned",
+    "default_dropin",
+]
 
 #: Keys of a drop-in variant that the comparison reads (not ``make_dropin_netpg``'s).
 COMPARISON_KEYS = ("label", "cpu_cap_per_run", "env_steps_factor")
+#: ``make_dropin_netpg`` arguments every drop-in variant of the comparison must pass
+#: explicitly (plus ``lanes_per_run`` with ``collector="queue"``): the builder's defaults
+#: for them may change (e.g. become automatic), and the committed numbers must stay what
+#: the settings reproduce.
+PINNED_KEYS = ("collector", "samples_per_run")
+
+
+def check_pinned(env: str, name: str, kw: dict[str, Any]) -> None:
+    """Raise unless the drop-in variant ``kw`` pins :data:`PINNED_KEYS` (and ``lanes_per_run``
+    with the job queue), naming the variant and the missing keys."""
+    missing = [k for k in PINNED_KEYS if kw.get(k) is None]
+    if kw.get("collector") == "queue" and kw.get("lanes_per_run") is None:
+        missing.append("lanes_per_run")
+    if missing:
+        raise ValueError(
+            f"drop-in variant {name!r} on env={env!r} leaves {missing} to make_dropin_netpg's "
+            "defaults, which may change: pass them explicitly (e.g. collector='sync', "
+            "samples_per_run=1; lanes_per_run=1 with collector='queue') so that its numbers "
+            "stay reproducible."
+        )
 
 
 def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
@@ -31,10 +58,30 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
     after the pilot from ``benchmarks/results/estimator_variance/results.md``: on the
     newsvendor at the initial policy it has 0.22 +- 0.01 of the paper estimator's
     variance x env steps).
+    ``netpg_lb_a03`` and ``netpg_lb_m4`` (second pilot, ``pilot_dropin.json``
+    ``netpg_lb_*``: 3 seeds, 320k env steps): ``netpg_lb`` stalls because its step
+    ``alpha0 / sqrt(t)`` is down to ``0.0013`` after ~6000 iterations while the policies
+    saturate; ``netpg_lb_a03`` is it with ``alpha0 = 0.3`` (-0.202 [-0.225, -0.179] at 320k),
+    ``netpg_lb_m4`` averages ``M = 4`` samples per step on the same single lane, so ``t``
+    grows 4x slower per env step, with ``alpha0 = 0.4`` (-0.205 [-0.249, -0.160]);
+    ``netpg_lb_m4_a02`` is ``netpg_lb_m4`` at ``alpha0 = 0.2`` (not piloted: run with 5 seeds
+    after ``netpg_lb_m4``'s seeds split into fast and stalled ones; see results.md).
+    Step sizes and the paper's results: every variant here uses ``beta = 0.5``, the
+    condition of Theorem ``thm_rate`` (the rate); Theorem ``thm_as_con`` (almost-sure
+    convergence) needs ``beta`` in ``(1/2, 1)``, so none has it. ``alpha0`` and ``M``
+    (an average of unbiased samples) enter neither condition; the normalised step keeps
+    them only while its scale ``s_t`` stays within fixed positive bounds. The learned
+    baseline is not the paper's estimator: unbiased with exact beliefs, not exactly with
+    inexact ones, so the ``netpg_lb*`` variants are outside the proofs.
     Balance: ``netpg_m32``, synchronous ``M = 32`` with the normalised step
     (``alpha0 = 0.05``), the pilot's least bad (-0.71 [-0.89, -0.54] after 25 CPU s;
     random -0.60), and ``netpg_queue``, the best queue setting (``M = 32``, ``S = 16``:
     -0.78 [-1.09, -0.46]); both on the equal-total CPU cap with a reading at 25 CPU s.
+    ``netpg_queue_m64``: the queue at ``M = 64`` on the same 16 lanes per run (added after
+    the queue's longest-first scheduling; not piloted), same step.
+
+    Every variant passes ``collector``, ``samples_per_run`` and, with the queue,
+    ``lanes_per_run`` (:data:`PINNED_KEYS`): the builder's defaults may change.
     """
     linear = {"num_cells": ()}
     return {
@@ -52,6 +99,21 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
                 estimator="learned_baseline", step_rule="plain", alpha0=0.1,
                 policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
             ),
+            "netpg_lb_a03": dict(
+                collector="queue", samples_per_run=1, lanes_per_run=1,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.3,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m4": dict(
+                collector="queue", samples_per_run=4, lanes_per_run=1,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.4,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m4_a02": dict(
+                collector="queue", samples_per_run=4, lanes_per_run=1,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.2,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
         },
         "balance": {
             "netpg_m32": dict(
@@ -60,6 +122,10 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
             ),
             "netpg_queue": dict(
                 collector="queue", samples_per_run=32, lanes_per_run=16, step_rule="normalized",
+                alpha0=0.05, cpu_cap_per_run=True,
+            ),
+            "netpg_queue_m64": dict(
+                collector="queue", samples_per_run=64, lanes_per_run=16, step_rule="normalized",
                 alpha0=0.05, cpu_cap_per_run=True,
             ),
         },
@@ -126,15 +192,21 @@ class ComparisonSettings:
     # settings it was run with, so the committed numbers are what this code reproduces.
     netpg_balance: dict[str, Any] = field(
         default_factory=lambda: dict(
-            alpha0=0.1, samples_per_run=4, step_rule="plain", truncation="terminate"
+            collector="sync",
+            alpha0=0.1,
+            samples_per_run=4,
+            step_rule="plain",
+            truncation="terminate",
         )
     )
     """Keyword arguments of ``make_dropin_netpg`` for NetPG on ``balance`` (untuned; the
-    paper's plain step and the former truncation treatment, see the comment above)."""
+    paper's plain step and the former truncation treatment, see the comment above; the
+    collector and ``M`` are pinned too, see :data:`PINNED_KEYS`)."""
     dropin: dict[str, dict[str, dict[str, Any]]] = field(default_factory=lambda: default_dropin())
     """Drop-in NetPG variants per env: ``{env: {name: make_dropin_netpg kwargs}}``.
 
-    Names start with ``netpg_`` (the trial kind ``"dropin"``). Three keys are the
+    Names start with ``netpg_`` (the trial kind ``"dropin"``). Every variant pins
+    :data:`PINNED_KEYS` (and ``lanes_per_run`` with the queue; :func:`check_pinned`). Three keys are the
     comparison's, not the builder's: ``"label"`` (the legend), ``"cpu_cap_per_run"``
     (``True``: the variant's trainer may use ``seeds x cpu_cap_s`` of CPU, the same total
     CPU as the ``seeds`` PPO runs; an evaluation is added where it passes ``cpu_cap_s``,

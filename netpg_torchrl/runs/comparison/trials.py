@@ -40,7 +40,11 @@ from netpg_torchrl.runs.comparison.envs import (
     references,
 )
 from netpg_torchrl.runs.comparison.progress import run_on_progress
-from netpg_torchrl.runs.comparison.settings import COMPARISON_KEYS, ComparisonSettings
+from netpg_torchrl.runs.comparison.settings import (
+    COMPARISON_KEYS,
+    ComparisonSettings,
+    check_pinned,
+)
 
 __all__ = [
     "REFERENCES",
@@ -82,17 +86,22 @@ def dropin_kwargs(settings: ComparisonSettings, algorithm: str, env: str) -> dic
     """The drop-in variant's settings (``make_dropin_netpg`` kwargs plus :data:`COMPARISON_KEYS`).
 
     ``netpg`` on balance is ``settings.netpg_balance`` (the committed settings); a
-    ``netpg_<name>`` is ``settings.dropin[env][name]``.
+    ``netpg_<name>`` is ``settings.dropin[env][name]``. Raises (:func:`check_pinned`) if
+    the variant leaves the collector, ``samples_per_run`` or (queue) ``lanes_per_run`` to
+    the builder's defaults.
     """
     if algorithm == "netpg" and env == "balance":
-        return dict(settings.netpg_balance)
-    variants = settings.dropin.get(env, {})
-    if algorithm not in variants:
-        raise ValueError(
-            f"algorithm={algorithm!r} is not a drop-in variant on env={env!r}: settings.dropin"
-            f"[{env!r}] has {sorted(variants)}; add it there."
-        )
-    return dict(variants[algorithm])
+        kw = dict(settings.netpg_balance)
+    else:
+        variants = settings.dropin.get(env, {})
+        if algorithm not in variants:
+            raise ValueError(
+                f"algorithm={algorithm!r} is not a drop-in variant on env={env!r}: "
+                f"settings.dropin[{env!r}] has {sorted(variants)}; add it there."
+            )
+        kw = dict(variants[algorithm])
+    check_pinned(env, algorithm, kw)
+    return kw
 
 
 def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
@@ -103,7 +112,7 @@ def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
     m = kw.get("samples_per_run", 1)
     parts = [collector, f"M={m}"]
     if collector == "queue":
-        parts.append(f"S={kw.get('lanes_per_run') or max(1, m // 4)}")
+        parts.append(f"S={kw['lanes_per_run']}")  # pinned: check_pinned
     if kw.get("t1_draws", 1) != 1:
         parts.append(f"D={kw['t1_draws']}")
     if kw.get("estimator") is not None:
