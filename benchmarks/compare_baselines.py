@@ -4,6 +4,8 @@
     python benchmarks/compare_baselines.py --quick         # seconds; used by the test suite
     python benchmarks/compare_baselines.py --pilot         # the alpha0 / PPO-config pilot
     python benchmarks/compare_baselines.py --pilot-dropin  # the drop-in variants' pilot
+    python benchmarks/compare_baselines.py --pilot-dropin --envs newsvendor --seeds 3 \\
+        --nv-env-steps 320000 --nv-cpu 10000 --pilot-names netpg_lb_a03 --out /tmp/p  # longer
     python benchmarks/compare_baselines.py --add newsvendor/netpg_lb   # one more variant
     python benchmarks/compare_baselines.py --replot        # redraw PNGs + results.md from results.json
 
@@ -159,6 +161,7 @@ def quick_settings(seeds: int = 2) -> ComparisonSettings:
         balance_max_steps=10,
         balance_agents=2,
         netpg_balance=dict(
+            collector="sync",
             alpha0=0.1,
             step_rule="plain",
             truncation="terminate",
@@ -293,6 +296,19 @@ DROPIN_CANDIDATES: dict[str, dict[str, dict]] = {
                                            policy_kwargs={"num_cells": ()}),
         "netpg_sync_m1_norm_a1": dict(collector="sync", samples_per_run=1, step_rule="normalized",
                                    alpha0=1.0, policy_kwargs={"num_cells": ()}),
+        # second pilot (after netpg_lb's full run: -0.250 at 311k env steps, its step size
+        # alpha0 / sqrt(t) down to 0.0013 after ~6000 iterations): the learned baseline
+        # with larger or slower-decaying steps (more samples per iteration -> fewer t)
+        **{f"netpg_lb_{tag}": dict(collector="queue", samples_per_run=m, lanes_per_run=lanes,
+                                   estimator="learned_baseline", step_rule=rule, alpha0=a0,
+                                   policy_kwargs={"num_cells": ()})
+           for tag, m, lanes, rule, a0 in (("a03", 1, 1, "plain", 0.3),
+                                           ("a1", 1, 1, "plain", 1.0),
+                                           ("m4_a04", 4, 1, "plain", 0.4),
+                                           ("m4_a08", 4, 1, "plain", 0.8),
+                                           ("m8_a1", 8, 2, "plain", 1.0),
+                                           ("norm_a005", 1, 1, "normalized", 0.05),
+                                           ("m4_norm_a01", 4, 1, "normalized", 0.1))},
     },
     "balance": {
         "netpg_queue_m8_s8_norm_a02": dict(
@@ -314,16 +330,26 @@ DROPIN_CANDIDATES: dict[str, dict[str, dict]] = {
 }  # fmt: skip
 
 
-def pilot_dropin(out: Path, envs: tuple[str, ...], seeds: int, names: tuple[str, ...] = ()) -> dict:
+def pilot_dropin(
+    out: Path,
+    envs: tuple[str, ...],
+    seeds: int,
+    names: tuple[str, ...] = (),
+    *,
+    nv_env_steps: int = 40_000,
+    nv_cpu_s: float = 40.0,
+) -> dict:
     """The drop-in variants' pilot: each candidate of :data:`DROPIN_CANDIDATES` on a short
-    budget (newsvendor 40k env steps per run or 40 CPU s; balance the full run's 25 CPU s
-    cap), ``seeds`` replications, run one after the other in this process (only ``names``
-    if given). Writes ``pilot_dropin.json`` (per candidate: final value with its CI, env
-    steps, CPU s; a later call adds to it)."""
+    budget (newsvendor ``nv_env_steps`` env steps per run or ``nv_cpu_s`` CPU s, default
+    40k / 40 s, evaluated every 20k env steps, at least 3 times; balance the full run's
+    25 CPU s cap), ``seeds`` replications, run one after the other in this process (only
+    ``names`` if given). Writes ``pilot_dropin.json`` (per candidate: final value with its
+    CI, env steps, CPU s, the curve and the candidate's own budget; a later call adds to
+    it)."""
     torch.set_num_threads(1)
     s = ComparisonSettings(seeds=seeds, workers=1, envs=envs)
-    s.newsvendor = dataclasses.replace(s.newsvendor, env_steps=40_000, cpu_cap_s=40.0,
-                                       eval_points=3)  # fmt: skip
+    s.newsvendor = dataclasses.replace(s.newsvendor, env_steps=nv_env_steps, cpu_cap_s=nv_cpu_s,
+                                       eval_points=max(3, nv_env_steps // 20_000 + 1))  # fmt: skip
     s.balance = dataclasses.replace(s.balance, eval_points=3)
     s.dropin = {env: DROPIN_CANDIDATES[env] for env in envs}
     path = out / "pilot_dropin.json"
@@ -344,6 +370,7 @@ def pilot_dropin(out: Path, envs: tuple[str, ...], seeds: int, names: tuple[str,
                 report[env][name] = {
                     "settings": rec["settings"],
                     "final": seed_ci([p["value"] for p in finals]),
+                    "final_per_seed": [p["value"] for p in finals],
                     "env_steps": finals[0]["env_steps"],
                     "cpu_s": finals[0]["cpu_s"],
                     "iterations": [p["iteration"] for p in finals],
@@ -352,6 +379,9 @@ def pilot_dropin(out: Path, envs: tuple[str, ...], seeds: int, names: tuple[str,
                                  "cpu_s": rec["runs"][0]["points"][k]["cpu_s"]}
                               for k in range(len(rec["runs"][0]["points"]))],
                     "job_s": time.perf_counter() - t0,
+                    "budget": dataclasses.asdict(s.budget(env)),
+                    "seeds": seeds,
+                    "loadavg_end": _loadavg(),
                 }  # fmt: skip
             print(env, name, json.dumps({k: v for k, v in report[env][name].items()
                                           if k in ("final", "env_steps", "cpu_s", "error")}),
@@ -407,24 +437,31 @@ def add_variants(out: Path, s: ComparisonSettings, jobs: list[str], command: str
     For a variant added after a full run: its runs are summarised as the full run's are,
     the env's targets are recomputed, and ``meta.added`` records the command, the job's
     wall time and the load, so the report says which rows were run separately.
+    ``results.json`` is read again after each trial and the row merged into it, so that
+    ``--add`` runs in separate processes on the same folder keep each other's rows.
     """
-    payload = json.loads((out / "results.json").read_text())
-    envs, meta = payload["envs"], payload["meta"]
+    if not jobs:
+        raise SystemExit("--add needs at least one env/algorithm, e.g. newsvendor/netpg_lb.")
+    path = out / "results.json"
     for job in jobs:
         env, algo = job.split("/", 1)
+        envs = json.loads(path.read_text())["envs"]
         if env not in envs:
             raise SystemExit(f"--add {job}: results.json has no env {env!r} (has {sorted(envs)}).")
         load0 = _loadavg()
         rec = run_trial_record(s, algo, env, 0)
         if "error" in rec:
             raise SystemExit(f"--add {job} failed: {rec['error']}\n{rec['traceback']}")
+        payload = json.loads(path.read_text())  # what other --add runs wrote meanwhile
+        envs, meta = payload["envs"], payload["meta"]
         envs[env]["algorithms"][algo] = summarize_algo(rec["runs"], [rec], algo)
         envs[env]["targets"] = targets(env, envs[env])
         meta.setdefault("added", []).append({"job": rec["job"], "command": command,
                                              "job_s": round(rec["job_s"], 1),
                                              "loadavg_start": load0, "loadavg_end": _loadavg()})  # fmt: skip
         meta.setdefault("jobs", {})[rec["job"]] = round(rec["job_s"], 1)
-    return write_outputs(out, envs, meta)
+        written = write_outputs(out, envs, meta)
+    return written
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -481,7 +518,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.pilot_dropin:
         envs = tuple(e for e in args.envs.split(",") if e)
         names = tuple(n for n in args.pilot_names.split(",") if n)
-        return pilot_dropin(args.out, envs, args.seeds or ComparisonSettings().seeds, names)
+        nv = {k: v for k, v in (("nv_env_steps", args.nv_env_steps), ("nv_cpu_s", args.nv_cpu))
+              if v is not None}  # fmt: skip
+        return pilot_dropin(args.out, envs, args.seeds or ComparisonSettings().seeds, names, **nv)
 
     s = settings_from_args(args)
     command = "python benchmarks/compare_baselines.py " + " ".join(

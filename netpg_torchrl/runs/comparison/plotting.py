@@ -11,7 +11,7 @@ __all__ = ["ALGO_COLOR", "MIN_SEEDS_FOR_BAND", "algo_color", "feasible_max", "pl
 
 ALGO_COLOR = {"netpg": "C0", "ind": "C1", "ippo": "C2", "mappo": "C3"}
 #: Colours of the drop-in variants ``netpg_<name>``, in their sorted order.
-_VARIANT_COLORS = ("C4", "C5", "C6", "C8", "C9")
+_VARIANT_COLORS = ("C4", "C5", "C6", "C8", "C9", "#393b79", "#8c6d31", "#637939")
 _REF_STYLE = {"random": ("gray", "--"), "optimal": ("k", ":"), "heuristic": ("purple", "-.")}
 #: Fewer seeds than this: no CI band, the seeds' own curves instead. With 3 seeds the
 #: Student-t half-width is 2.48 s (t_{0.975,2} = 4.30 over sqrt(3)): for a bimodal
@@ -48,19 +48,73 @@ def feasible_max(env: dict) -> float | None:
     return ref.get("mean")
 
 
+#: The zoom panel's y-range: the optimum minus / plus these fractions of the random-to-
+#: optimum gap (the newsvendor's target threshold is at 1% of it).
+ZOOM_BELOW, ZOOM_ABOVE = 0.10, 0.01
+
+
+def _thousands(x: float, _pos=None) -> str:
+    """Tick label of an env-step axis: ``50k`` rather than ``50000`` (they collide at 4 panels)."""
+    return f"{x / 1000:g}k" if x else "0"
+
+
+def _zoom_window(env: dict) -> tuple[float, float] | None:
+    """The zoom panel's y-range where the env has a reach target (newsvendor), else ``None``."""
+    t = env.get("targets") or {}
+    if not all(isinstance(t.get(k), float | int) for k in ("threshold", "optimum", "random")):
+        return None
+    gap = t["optimum"] - t["random"]
+    return t["optimum"] - ZOOM_BELOW * gap, t["optimum"] + ZOOM_ABOVE * gap
+
+
+def _plot_zoom(ax, env: dict, window: tuple[float, float]) -> None:
+    """Each seed's curve (thin) and the mean (thick) vs env steps near the optimum, with the
+    target's threshold and, where IPPO reaches it, the limit of 2x IPPO's env steps. No CI
+    bands: zoomed in, the wide ones of the bimodal variants would cover the panel (they are
+    in the left panel and in results.md)."""
+    t = env["targets"]
+    for algo in sorted(env["algorithms"], key=algo_rank):
+        res = env["algorithms"][algo]
+        col = algo_color(algo, env["algorithms"])
+        for run in res.get("runs", []):
+            pts = run["points"]
+            ax.plot([p["env_steps"] for p in pts], [p["value"] for p in pts], color=col,
+                    lw=0.7, alpha=0.45)  # fmt: skip
+        c = res["curve"]
+        ax.plot([p["env_steps"] for p in c], [p["mean"] for p in c], marker="o", ms=3, lw=1.8,
+                color=col)  # fmt: skip
+    ax.axhline(t["threshold"], color="k", lw=1.2, ls="-",
+               label=f"target: mean >= {t['threshold']:.3f}")  # fmt: skip
+    ax.axhline(t["optimum"], color="k", ls=":", lw=1)
+    if t.get("limit_env_steps"):
+        ax.axvline(t["limit_env_steps"], color="k", ls="--", lw=1.2,
+                   label=f"target: within 2x IPPO's env steps ({t['limit_env_steps']:,.0f})")  # fmt: skip
+    ax.set_ylim(*window)
+    ax.xaxis.set_major_formatter(_thousands)
+    ax.set_xlabel("environment steps per run (zoom near the optimum; no bands)")
+    ax.set_ylabel("team value: seeds (thin), mean (thick)")
+    ax.grid(alpha=0.3)
+
+
 def plot_env(name: str, env: dict, path: Path):
     """Write ``path`` (PNG) from one env of :func:`~.summary.aggregate`'s output.
 
     Per algorithm: each seed's curve (thin) and the mean over seeds (thick, markers).
     A 95% CI band is drawn only with at least :data:`MIN_SEEDS_FOR_BAND` seeds, and
-    clipped at the optimum (a team value cannot exceed it; the note says so). The
-    legend sits below the panels, off the data. Returns the (saved) Figure.
+    clipped at the optimum (a team value cannot exceed it; the note says so). Where the
+    env has a reach target (the newsvendor's), a fourth panel zooms in near the optimum
+    with the target's threshold and env-step limit. The legend sits below the panels, off
+    the data. Returns the (saved) Figure.
     """
     from matplotlib.figure import Figure  # no pyplot: no global backend state
 
     rows = -(-(len(env["algorithms"]) + len(env["references"])) // 3)  # legend rows
-    fig = Figure(figsize=(17, 5.0 + 0.22 * rows), layout="constrained")
-    axes = fig.subplots(1, 3, sharey=True)
+    zoom = _zoom_window(env)
+    fig = Figure(figsize=(22 if zoom else 17, 5.0 + 0.22 * rows), layout="constrained")
+    axes = list(fig.subplots(1, 4 if zoom else 3))
+    for ax in axes[1:3]:
+        ax.sharey(axes[0])
+        ax.tick_params(labelleft=False)
     top = feasible_max(env)
     banded, seeds_only = [], []
     for ax, (xkey, xlabel) in zip(axes, _AXES):
@@ -103,6 +157,8 @@ def plot_env(name: str, env: dict, path: Path):
             # start, at 0 s, is not drawn)
             ax.set_xscale("log", nonpositive="mask")
             xlabel += ", log scale"
+        if xkey == "env_steps":
+            ax.xaxis.set_major_formatter(_thousands)
         ax.set_xlabel(xlabel)
         ax.grid(alpha=0.3)
     # y-range: every seed's values and the reference lines
@@ -119,6 +175,8 @@ def plot_env(name: str, env: dict, path: Path):
         pad = 0.06 * (hi - lo) + 1e-3
         axes[0].set_ylim(lo - pad, hi + pad)
     axes[0].set_ylabel("team value (discounted, Monte Carlo)")
+    if zoom:
+        _plot_zoom(axes[3], env, zoom)
     st = env["settings"]
     note = (
         "times: training only (evaluations excluded), 1 torch thread; NetPG/Ind: the whole "
@@ -135,6 +193,11 @@ def plot_env(name: str, env: dict, path: Path):
         )
     fig.suptitle(f"{name}: {st['env']}\n{st['eval']}\n{note}", fontsize=9)
     handles, labels = axes[0].get_legend_handles_labels()
+    if zoom:
+        for h, lab in zip(*axes[3].get_legend_handles_labels(), strict=True):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
     ncol = min(len(labels), 3)
     fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize=8)
     fig.savefig(path, dpi=120)
