@@ -23,6 +23,10 @@ prints the gap as it goes, and writes to ``--out`` (default ``benchmarks/results
                                                                       # the committed warmup/ results
     python benchmarks/finite_mpg.py --main-time 60 --large-time 20 --games 4x2x2   # smoke
 
+Why coupled runs stay above the target (the estimator's SNR per iteration, the largest
+logit, and the non-Nash stationary point three of four runs converge to) is measured in
+``benchmarks/results/finite_mpg/diagnosis/`` (``results.md`` there, with its scripts).
+
 The time limits are CPU seconds of the process that trains (``time.process_time``),
 so that a shared machine's load does not change how much training a run gets; wall
 seconds are recorded beside them. ``--jobs 1`` (default) runs one game at a time,

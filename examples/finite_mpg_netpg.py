@@ -41,6 +41,18 @@ gap 28.5%, max 45.5% at iteration 33), against 0.000 with 40 rounds (10.0% / 13.
 iteration 40). Several rounds per iteration are one step of eq. ``eq_local_update``
 over a composed graph (:func:`extra_consensus`), so this is still the paper's algorithm.
 
+Where coupled runs still end (measured, ``benchmarks/results/finite_mpg/diagnosis/``): with
+these defaults 3 of 4 runs end in the basin of one stationary point of the potential
+over the coupled parametrisation that is not a Nash equilibrium (exact ascent from their
+state after 132 iterations ends at 14.3-14.7% of the uniform policy's gap, gradient
+<= 8e-10): agent 0's best
+response in state 0 is an action that agents 2 and 4 hold with large logits, so its
+coupled logit for it stays suppressed (eq. ``eq_policy``). Theorem ``thm_as_con``
+promises a stationary point, not a Nash equilibrium; the batch and step schedules only
+change how often runs land there. The estimator's SNR is 7.4-9.7 at iteration 1, about 1
+by iteration 4 and 0.08 (median) once ``M_t = M``; the third step (``M_t = 4096``) is the
+first after which exact ascent no longer reaches the equilibrium from every run.
+
     python examples/finite_mpg_netpg.py                   # coupled, N=8, S=2, K=4, 10 CPU-min cap
     python examples/finite_mpg_netpg.py --independent     # the paper's "Ind" policies
     python examples/finite_mpg_netpg.py --warmup-samples 0   # a fixed batch of --samples-per-run
