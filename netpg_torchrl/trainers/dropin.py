@@ -74,9 +74,9 @@ __all__ = [
 DropinEstimator = Literal["q", "advantage", "td", "learned_baseline"]
 
 #: ``samples_per_run`` of the job-queue default, with ``lanes_per_run = 64 // 4 = 16``.
-#: Chosen for the speed targets of issue 12 (``python benchmarks/job_queue.py``, R = 4
-#: runs, 1 torch thread, against TorchRL IPPO on the same env, see its results.json and
-#: the README's job-queue table): at ``M / lanes = 4`` the longest-first queue keeps
+#: Chosen for the speed targets of issue 12 (``python benchmarks/dropin_defaults.py``,
+#: R = 4 runs, 1 torch thread, against TorchRL IPPO on the same env, see its results.json
+#: and the README's job-queue section; 0.52-0.73x IPPO's CPU per frame there): at ``M / lanes = 4`` the longest-first queue keeps
 #: 90-94% of the lane-steps at work on VMAS balance and navigation and on the PettingZoo
 #: newsvendor, and 16 lanes per run are enough for VMAS, whose step costs about the same
 #: for 32 envs as for 256. Fewer samples per lane leave more lanes idle at the end of an
@@ -305,11 +305,13 @@ def make_dropin_netpg(
             run's ``M`` samples in one batch per iteration
             (:class:`~netpg_torchrl.collectors.TwoHorizonCollector`, env batch
             ``[R, (M,) L]``: every lane steps until the slowest sample of the batch is
-            done), the paper's loop; its resume from :meth:`NetPGTrainer.state_dict` is
-            bit-identical, the queue's is not (jobs in flight are dropped). ``None``
+            done), the paper's loop. A resume from :meth:`NetPGTrainer.state_dict` is
+            bit-identical for both when saved between ``train()`` calls; for the queue
+            not when saved between ``step()`` calls with jobs in flight (the load drops
+            them). ``None``
             (default): ``"queue"``, or ``"sync"`` with ``t1_draws > 1`` (which the queue
             does not support). Both compute the same estimator (same distribution of
-            samples, other random draws). ``benchmarks/job_queue.py`` measured the
+            samples, other random draws). ``benchmarks/dropin_defaults.py`` measured the
             default (``R = 4``, ``M = 64``, 16 lanes per run) against TorchRL IPPO on
             the same env: see :data:`DEFAULT_SAMPLES_PER_RUN`.
         lanes_per_run: env lanes per run for ``collector="queue"``; default
