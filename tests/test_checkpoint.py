@@ -254,6 +254,22 @@ def test_run_experiment_resume_matches_an_uninterrupted_run(tmp_path):
         run_experiment(other, log=None)
 
 
+def test_run_experiment_resume_of_a_job_queue_run_is_bit_identical(tmp_path):
+    """The run layer advances a queue run by ``trainer.train(1)``: no job in flight at a
+    checkpoint, and each train() restarts the queue, so the resumed run matches."""
+
+    def cfg(path, n, **run):
+        c = _cfg(path, n, **run)
+        c.netpg = NetPGConfig(**SMALL, collector="queue", lanes_per_run=2)  # backend torchrl
+        return c
+
+    full = run_experiment(cfg(tmp_path / "full", 4), log=None).metrics
+    run_experiment(cfg(tmp_path / "part", 2), log=None)
+    resumed = run_experiment(cfg(tmp_path / "part", 4, resume=True), log=None)
+    assert resumed.resumed_from == 2
+    _assert_identical(resumed.metrics, full)
+
+
 def test_sigterm_saves_and_resume_continues(tmp_path):
     """The example stops cleanly on SIGTERM; --resume then reproduces an uninterrupted run."""
     out = tmp_path / "run"

@@ -186,8 +186,9 @@ class TorchRLBackend:
 
         With ``collector="queue"`` one iteration of *every* run (``trainer.train(1)``):
         the runs that finish first wait for the others, so that the run loop sees whole
-        rows and checkpoints with no job in flight. A resumed queue run restarts its
-        lanes, so it is not bit-identical to an uninterrupted one.
+        rows and checkpoints with no job in flight. Every ``train`` call restarts the
+        queue on fresh lanes, so a resumed queue run is bit-identical to an
+        uninterrupted one (``tests/test_checkpoint.py``).
         """
         _check_n(n)
         if self.trainer.asynchronous:
