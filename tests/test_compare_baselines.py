@@ -74,7 +74,7 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert nv["errors"] == []
     assert set(nv["algorithms"]) == {
         "netpg", "ind", "ippo", "mappo", "netpg_dropin", "netpg_queue", "netpg_lb", "netpg_lb_a03",
-        "netpg_lb_m4", "netpg_lb_m4_a02",
+        "netpg_lb_m4", "netpg_lb_m4_a02", "netpg_lb_m4_a03", "netpg_lb_m8_a04",
     }  # fmt: skip
     for algo, res in nv["algorithms"].items():
         assert res["n_seeds"] == 2, algo
@@ -487,6 +487,8 @@ def test_trials_are_plain_picklable_calls_and_failures_are_recorded():
                               ("netpg_queue", "newsvendor", 0), ("netpg_lb", "newsvendor", 0),
                               ("netpg_lb_a03", "newsvendor", 0), ("netpg_lb_m4", "newsvendor", 0),
                               ("netpg_lb_m4_a02", "newsvendor", 0),
+                              ("netpg_lb_m4_a03", "newsvendor", 0),
+                              ("netpg_lb_m8_a04", "newsvendor", 0),
                               ("netpg_dropin", "newsvendor", 0),
                               ("ippo", "newsvendor", 0), ("ippo", "newsvendor", 1),
                               ("mappo", "newsvendor", 0), ("mappo", "newsvendor", 1),

@@ -65,7 +65,9 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
     ``netpg_lb_m4`` averages ``M = 4`` samples per step on the same single lane, so ``t``
     grows 4x slower per env step, with ``alpha0 = 0.4`` (-0.205 [-0.249, -0.160]);
     ``netpg_lb_m4_a02`` is ``netpg_lb_m4`` at ``alpha0 = 0.2`` (not piloted: run with 5 seeds
-    after ``netpg_lb_m4``'s seeds split into fast and stalled ones; see results.md).
+    after ``netpg_lb_m4``'s seeds split into fast and stalled ones; see results.md);
+    ``netpg_lb_m4_a03`` (``alpha0 = 0.3``) and ``netpg_lb_m8_a04`` (``M = 8`` on 2 lanes,
+    less noise per step, ``alpha0 = 0.4``) were run with 5 seeds after those two, not piloted.
     Step sizes and the paper's results: every variant here uses ``beta = 0.5``, the
     condition of Theorem ``thm_rate`` (the rate); Theorem ``thm_as_con`` (almost-sure
     convergence) needs ``beta`` in ``(1/2, 1)``, so none has it. ``alpha0`` and ``M``
@@ -112,6 +114,16 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
             "netpg_lb_m4_a02": dict(
                 collector="queue", samples_per_run=4, lanes_per_run=1,
                 estimator="learned_baseline", step_rule="plain", alpha0=0.2,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m4_a03": dict(
+                collector="queue", samples_per_run=4, lanes_per_run=1,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.3,
+                policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m8_a04": dict(
+                collector="queue", samples_per_run=8, lanes_per_run=2,
+                estimator="learned_baseline", step_rule="plain", alpha0=0.4,
                 policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
             ),
         },
