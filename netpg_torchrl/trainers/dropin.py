@@ -41,6 +41,7 @@ from typing import Any, Literal
 
 from torchrl.envs import EnvBase
 
+from netpg_torchrl.checks import check_int
 from netpg_torchrl.collectors.job_queue import JobQueueCollector
 from netpg_torchrl.collectors.two_horizon import Truncation, TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs.batching import (
@@ -58,7 +59,7 @@ from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_poli
 from netpg_torchrl.objectives.learned_baseline import LearnedBaseline, LearnedBaselineLoss
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
-from netpg_torchrl.trainers.newsvendor import check_count, check_device, seed_streams
+from netpg_torchrl.trainers.newsvendor import check_device, seed_streams
 from netpg_torchrl.transforms.consensus import ConsensusTransform
 
 __all__ = [
@@ -340,7 +341,7 @@ def make_dropin_netpg(
         it), and ``trainer.estimator`` / ``.estimator_reason`` record the choice.
     """
     check_env_fn(env_fn)
-    n_replications = check_count(n_replications, "n_replications")
+    n_replications = check_int("n_replications", n_replications)
     defaults = []
     if collector is None:
         collector = "queue" if t1_draws == 1 else "sync"
@@ -348,7 +349,7 @@ def make_dropin_netpg(
     if samples_per_run is None:
         samples_per_run = DEFAULT_SAMPLES_PER_RUN if collector == "queue" else 1
         defaults.append(f"samples_per_run={samples_per_run}")
-    samples_per_run = check_count(samples_per_run, "samples_per_run")
+    samples_per_run = check_int("samples_per_run", samples_per_run)
     if batched not in BATCHED_MODES:
         raise ValueError(
             f"batched={batched!r} must be one of {list(BATCHED_MODES)}: how an unbatched env "
@@ -392,7 +393,7 @@ def make_dropin_netpg(
         if lanes_per_run is None:
             lanes_per_run = max(1, samples_per_run // 4)
             defaults.append(f"lanes_per_run={lanes_per_run}")
-        lanes_per_run = check_count(lanes_per_run, "lanes_per_run")
+        lanes_per_run = check_int("lanes_per_run", lanes_per_run)
         runs = (n_replications,)
     else:
         runs = (n_replications,) if samples_per_run == 1 else (n_replications, samples_per_run)

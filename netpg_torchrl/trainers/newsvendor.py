@@ -25,7 +25,6 @@ from netpg_torchrl.transforms.consensus import ConsensusTransform
 
 __all__ = [
     "MAX_SEED",
-    "check_count",
     "check_device",
     "check_seed",
     "make_newsvendor_netpg",
@@ -55,11 +54,6 @@ def check_seed(seed: int, *, name: str = "seed") -> int:
             f"the env, which take non-negative 64-bit seeds); e.g. {name}=0."
         )
     return int(seed)
-
-
-def check_count(value: int, name: str) -> int:
-    """``value`` as an int ``>= 1``, or a ``ValueError`` naming it (:func:`check_int`)."""
-    return check_int(name, value, 1)
 
 
 def seed_streams(
@@ -145,7 +139,7 @@ def make_newsvendor_netpg(
         )
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
-    n_replications = check_count(n_replications, "n_replications")
+    n_replications = check_int("n_replications", n_replications)
     seed = check_seed(seed)
     device = check_device(device)
     game = NewsvendorParams(
@@ -170,7 +164,7 @@ def make_newsvendor_netpg(
     head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
     actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
     queue = collector == "queue"
-    lanes = check_count(lanes_per_run, "lanes_per_run") if queue else lanes_for(estimator)
+    lanes = check_int("lanes_per_run", lanes_per_run) if queue else lanes_for(estimator)
     env = NewsvendorEnv(
         **dataclasses.asdict(game),
         batch_size=[n_replications, lanes],
