@@ -20,7 +20,7 @@ import argparse
 import time
 
 import torch
-from torchrl.envs import VmasEnv
+from torchrl.envs import StepCounter, TransformedEnv, VmasEnv
 
 from netpg_torchrl.evaluation import evaluate_runs
 from netpg_torchrl.trainers import make_dropin_netpg
@@ -37,6 +37,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--n-agents", type=int, default=2, help="number of agents N")
     p.add_argument("--max-steps", type=int, default=25, help="episode length")
+    p.add_argument(
+        "--time-limit",
+        choices=("vmas", "step-counter"),
+        default="vmas",
+        help="where the training env's episode length lives: 'vmas' (VmasEnv(max_steps=...), "
+        "which VMAS reports as terminated, so training treats it as absorbing; what the "
+        "README's numbers were measured with) or 'step-counter' (a TorchRL "
+        "StepCounter(max_steps=...) around VmasEnv(max_steps=None): truncation, which the "
+        "collector lifts during its rollouts, so the estimator sees the infinite-horizon "
+        "process, eq. eq_def_V). Evaluation always runs --max-steps steps",
+    )
     p.add_argument("--replications", type=int, default=4, help="independent runs R")
     p.add_argument(
         "--samples-per-run", type=int, default=32, help="two-horizon samples M per iteration"
@@ -82,19 +93,25 @@ def main(argv: list[str] | None = None) -> None:
 
     extra = {"collisions": False} if args.scenario == "navigation" else {}
 
-    def env_fn(*, n_envs: int, seed: int) -> VmasEnv:
+    def env_fn(*, n_envs: int, seed: int, max_steps: int | None = args.max_steps) -> VmasEnv:
         return VmasEnv(
             args.scenario,
             num_envs=n_envs,
             continuous_actions=True,
-            max_steps=args.max_steps,
+            max_steps=max_steps,
             n_agents=args.n_agents,
             seed=seed,
             **extra,
         )
 
+    def train_fn(*, n_envs: int, seed: int):
+        if args.time_limit == "vmas":
+            return env_fn(n_envs=n_envs, seed=seed)
+        base = env_fn(n_envs=n_envs, seed=seed, max_steps=None)
+        return TransformedEnv(base, StepCounter(max_steps=args.max_steps))
+
     trainer = make_dropin_netpg(
-        env_fn,
+        train_fn,
         n_replications=args.replications,
         collector=args.collector,
         samples_per_run=args.samples_per_run,

@@ -8,7 +8,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import PettingZooWrapper, SerialEnv, TransformedEnv, VmasEnv
+from torchrl.envs import PettingZooWrapper, SerialEnv, StepCounter, TransformedEnv, VmasEnv
 
 from netpg_torchrl.collectors import TwoHorizonCollector, lanes_for
 from netpg_torchrl.envs import (
@@ -150,6 +150,39 @@ def test_flat_vmas_batch_is_reshaped_and_partial_resets_pass_through():
     )
     m = trainer.train(2)
     assert m.batch_size == (2, 2) and torch.isfinite(m["reward"]).all()
+
+
+@pytest.mark.parametrize("collector", ["sync", "queue"])
+def test_a_step_counter_inside_a_vmas_factory_is_extended(collector):
+    """The factory's own ``TransformedEnv`` stays whole under the reshape, so its
+    StepCounter sees the flat batch it was built on and ``"extend"`` can lift it."""
+
+    def vmas_fn(*, n_envs, seed):
+        base = VmasEnv("navigation", num_envs=n_envs, n_agents=2, max_steps=None, seed=seed)
+        return TransformedEnv(base, StepCounter(max_steps=2))
+
+    kw = {"lanes_per_run": 2} if collector == "queue" else {}
+    trainer = make_dropin_netpg(
+        vmas_fn,
+        n_replications=2,
+        samples_per_run=4,
+        collector=collector,
+        gamma=0.9,
+        verbose=False,
+        policy_kwargs={"num_cells": (8,)},
+        baseline_kwargs={"num_cells": (8,)},
+        **kw,
+    )
+    col = trainer.collector
+    (counter,) = col.truncation_plan.counters  # "auto" extends every StepCounter it finds
+    batch = col.collect()
+    assert counter.max_steps == 2  # restored after the rollout
+    used = batch["ready"] if "ready" in batch.keys() else torch.ones_like(batch["valid"])
+    assert used.any() and batch["valid"][used].all() and not batch["cut"].any()
+    # the rollouts ran past the limit (gamma = 0.9: T1 + T2 > 2 for most samples)
+    assert int(batch["T1"].max()) + int(batch["T2"].max()) > 2
+    m = trainer.train(1)
+    assert torch.isfinite(m["reward"]).all()
 
 
 class _RootRewardGame(FiniteMarkovPotentialGame):

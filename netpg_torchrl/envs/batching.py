@@ -223,7 +223,10 @@ def make_batched_env(
     if bs == (total,):
         if len(shape) == 1:
             return env
-        return TransformedEnv(env, ReshapeBatch(shape))
+        # auto_unwrap=False keeps a factory's own TransformedEnv whole, so its transforms
+        # (e.g. a StepCounter) keep working on the flat [B] batch they were built on; merged
+        # into one Compose with the reshape they would see [R, M, L] specs and [B] resets.
+        return TransformedEnv(env, ReshapeBatch(shape), auto_unwrap=False)
     raise ValueError(
         f"env_fn returned an env with batch_size {bs}; expected [], [{total}] or {list(shape)} "
         f"(asked for n_envs={total})."
