@@ -284,7 +284,11 @@ def make_dropin_netpg(
             the return's mean instead of ``b = 0``. Data from earlier batches, so ``b``
             does not depend on the batch it is subtracted from; each costs one
             iteration's env steps, counted in the first iteration's ``env_steps``
-            (:meth:`NetPGTrainer.fit_baseline`).
+            (:meth:`NetPGTrainer.fit_baseline`). With the job queue a collect returns
+            once ``ready_fraction`` of the runs are ready and fits only those, so
+            ``baseline_warmup=1`` leaves most runs' ``b = 0`` for their first step
+            (measured: 2 of 5 runs fitted at ``ready_fraction=0.25``); raise it (4
+            fitted every run of the newsvendor comparison's ``M = 16`` variants).
         unbiased_scale: multiply the gradient by ``1/(1-gamma)`` (see :class:`NetPGLoss`:
             unbiased for ``nabla_i u_i`` when beliefs are exact) or use the literal
             eq. ``eq_def_sg``.
@@ -357,10 +361,7 @@ def make_dropin_netpg(
             "'serial': SerialEnv; 'parallel': ParallelEnv; 'adapter': one PettingZooBatchedEnv "
             "over the raw PettingZoo games)."
         )
-    if isinstance(baseline_warmup, bool) or not isinstance(baseline_warmup, numbers.Integral):
-        raise ValueError(f"baseline_warmup={baseline_warmup!r} must be an int >= 0.")
-    if baseline_warmup < 0:
-        raise ValueError(f"baseline_warmup={baseline_warmup} must be >= 0.")
+    baseline_warmup = check_int("baseline_warmup", baseline_warmup, 0)
     default_alpha0 = {"normalized": 0.05, "plain": 0.1}  # by step_rule, see the docstring
     if step_rule not in default_alpha0:
         raise ValueError(
