@@ -36,7 +36,6 @@ Estimators (``estimator=``):
 
 from __future__ import annotations
 
-import numbers
 from typing import Any, Literal
 
 from torchrl.envs import EnvBase
