@@ -8,6 +8,8 @@
         --nv-env-steps 320000 --nv-cpu 10000 --pilot-names netpg_lb_a03 --out /tmp/p  # longer
     python benchmarks/compare_baselines.py --add newsvendor/netpg_lb   # one more variant
     python benchmarks/compare_baselines.py --replot        # redraw PNGs + results.md from results.json
+    python benchmarks/results/baselines/stall/diagnose.py --variant netpg_lb_m4  # per-iteration
+        # gradient norms, saturation and baseline fit of a newsvendor variant (stall/results.md)
 
 Algorithms
 ----------

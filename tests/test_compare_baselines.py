@@ -75,6 +75,7 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert set(nv["algorithms"]) == {
         "netpg", "ind", "ippo", "mappo", "netpg_dropin", "netpg_queue", "netpg_lb", "netpg_lb_a03",
         "netpg_lb_m4", "netpg_lb_m4_a02", "netpg_lb_m4_a03", "netpg_lb_m8_a04",
+        "netpg_lb_m16_norm_a4", "netpg_lb_m16_norm_a6_b06",
     }  # fmt: skip
     for algo, res in nv["algorithms"].items():
         assert res["n_seeds"] == 2, algo
@@ -340,7 +341,7 @@ def test_every_dropin_variant_pins_the_collector_m_and_lanes(cb, monkeypatch):
 
     monkeypatch.setattr(trainers, "make_dropin_netpg", fake_builder)
     variants = _all_dropin_variants(cb)
-    assert len(variants) >= 2 + 9 + 9 + 15
+    assert len(variants) >= 2 + 11 + 11 + 15
     for env, name, s in variants:
         seen.clear()
         with pytest.raises(_Built):
@@ -362,6 +363,50 @@ def test_every_dropin_variant_pins_the_collector_m_and_lanes(cb, monkeypatch):
     bal = dataclasses.replace(tiny_settings(), netpg_balance=dict(alpha0=0.1))
     with pytest.raises(ValueError, match=r"'netpg' on env='balance' leaves \['collector', 'sam"):
         run_trial(bal, "netpg", "balance", 0)
+
+
+def test_dropin_labels_name_the_stabilisers_and_keep_the_committed_ones():
+    """``beta``, ``max_grad_norm`` and ``baseline_warmup`` show in a variant's legend where
+    they are not the builder's defaults; the legends of the committed rows stay what
+    ``results.json`` holds (so a later ``--add`` keeps the table consistent)."""
+    from netpg_torchrl.runs.comparison.trials import dropin_label
+
+    kw = dict(collector="queue", samples_per_run=16, lanes_per_run=4, step_rule="normalized",
+              alpha0=4.0, beta=0.6, max_grad_norm=3.0, baseline_warmup=4)  # fmt: skip
+    label = dropin_label("netpg_x", kw, 5)
+    assert "normalized a0=4.0, beta=0.6, clip 3.0, warm-up 4" in label
+    plain = dropin_label("netpg_x", dict(kw, beta=0.5, max_grad_norm=None, baseline_warmup=1), 5)
+    assert "beta" not in plain and "clip" not in plain and "warm-up" not in plain
+    committed = json.loads((ROOT / "benchmarks/results/baselines/results.json").read_text())
+    variants = ComparisonSettings().dropin
+    checked = 0
+    for env, vs in variants.items():
+        rows = committed["envs"][env]["algorithms"]
+        for name, vkw in vs.items():
+            if name in rows:
+                assert dropin_label(name, vkw, 5) == rows[name]["label"], (env, name)
+                checked += 1
+    assert checked >= 11
+
+
+def test_dropin_trial_records_which_runs_the_baseline_warmup_fitted(monkeypatch):
+    """With the job queue a warm-up collect returns once some runs are ready, so
+    ``baseline_warmup=1`` leaves runs with ``b = 0`` at their first step (measured in
+    ``stall/results.md``); the trial records each run's fits, and the committed
+    ``netpg_lb_m16_norm_a4`` warms every run's baseline up at least once."""
+    import netpg_torchrl.runs.comparison.trials as trials
+
+    def no_training(driver, budget, cpu_marks=()):
+        return [[] for _ in range(driver.n_runs)], "env_steps"
+
+    monkeypatch.setattr(trials, "run_on_progress", no_training)
+    s = ComparisonSettings()
+    one = run_trial(s, "netpg_lb_m4", "newsvendor", 0)["settings"]["baseline_fits_after_warmup"]
+    assert len(one) == 5 and 0 in one  # baseline_warmup=1: some runs start with b = 0
+    four = run_trial(s, "netpg_lb_m16_norm_a4", "newsvendor", 0)["settings"]
+    assert min(four["baseline_fits_after_warmup"]) >= 1, four["baseline_fits_after_warmup"]
+    sync = run_trial(s, "netpg_dropin", "newsvendor", 0)["settings"]
+    assert sync["baseline_fits_after_warmup"] is None  # no learned baseline
 
 
 def test_dropin_queue_trial_counts_each_runs_own_iterations():
@@ -489,6 +534,8 @@ def test_trials_are_plain_picklable_calls_and_failures_are_recorded():
                               ("netpg_lb_m4_a02", "newsvendor", 0),
                               ("netpg_lb_m4_a03", "newsvendor", 0),
                               ("netpg_lb_m8_a04", "newsvendor", 0),
+                              ("netpg_lb_m16_norm_a4", "newsvendor", 0),
+                              ("netpg_lb_m16_norm_a6_b06", "newsvendor", 0),
                               ("netpg_dropin", "newsvendor", 0),
                               ("ippo", "newsvendor", 0), ("ippo", "newsvendor", 1),
                               ("mappo", "newsvendor", 0), ("mappo", "newsvendor", 1),

@@ -11,7 +11,8 @@ __all__ = ["ALGO_COLOR", "MIN_SEEDS_FOR_BAND", "algo_color", "feasible_max", "pl
 
 ALGO_COLOR = {"netpg": "C0", "ind": "C1", "ippo": "C2", "mappo": "C3"}
 #: Colours of the drop-in variants ``netpg_<name>``, in their sorted order.
-_VARIANT_COLORS = ("C4", "C5", "C6", "C8", "C9", "#393b79", "#8c6d31", "#637939")
+_VARIANT_COLORS = ("C4", "C5", "C6", "C8", "C9", "#393b79", "#8c6d31", "#637939", "#e7298a",
+                   "#1b9e77", "#a6761d", "#17becf")  # fmt: skip
 _REF_STYLE = {"random": ("gray", "--"), "optimal": ("k", ":"), "heuristic": ("purple", "-.")}
 #: Fewer seeds than this: no CI band, the seeds' own curves instead. With 3 seeds the
 #: Student-t half-width is 2.48 s (t_{0.975,2} = 4.30 over sqrt(3)): for a bimodal

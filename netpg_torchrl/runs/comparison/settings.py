@@ -68,12 +68,27 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
     after ``netpg_lb_m4``'s seeds split into fast and stalled ones; see results.md);
     ``netpg_lb_m4_a03`` (``alpha0 = 0.3``) and ``netpg_lb_m8_a04`` (``M = 8`` on 2 lanes,
     less noise per step, ``alpha0 = 0.4``) were run with 5 seeds after those two, not piloted.
-    Step sizes and the paper's results: every variant here uses ``beta = 0.5``, the
-    condition of Theorem ``thm_rate`` (the rate); Theorem ``thm_as_con`` (almost-sure
-    convergence) needs ``beta`` in ``(1/2, 1)``, so none has it. ``alpha0`` and ``M``
-    (an average of unbiased samples) enter neither condition; the normalised step keeps
-    them only while its scale ``s_t`` stays within fixed positive bounds. The learned
-    baseline is not the paper's estimator: unbiased with exact beliefs, not exactly with
+    ``netpg_lb_m16_norm_a4`` (added after the stall diagnosis,
+    ``benchmarks/results/baselines/stall/results.md``; piloted there on the same 5
+    replication streams, 90k and 320k env steps, and on a second engine seed): the large
+    early plain steps saturate the seeds' policies within 1k-14k env steps, wherever they
+    happen to be, and at a poor saturated policy the plain step ``alpha_t |g|`` is ~0.05 per
+    iteration, too small to leave it; the normalised step (``alpha0 = 4``: a length per iteration, so a saturated policy still
+    moves) with ``M = 16`` samples on 4 lanes per run (less noise per step, 3x less CPU per
+    env step than one lane) and ``baseline_warmup = 4`` (with the queue one warm-up collect
+    fits only the runs ready in it: with ``1``, 3 of the 5 runs took their first step with
+    ``b = 0``; ``4`` fits each at least once). ``netpg_lb_m16_norm_a6_b06``: the same with
+    ``beta = 0.6`` (``alpha0 = 6``), the step decay that Theorem ``thm_as_con`` asks for
+    (piloted at 90k env steps on the same streams).
+    Step sizes and the paper's results: every variant here but ``netpg_lb_m16_norm_a6_b06``
+    uses ``beta = 0.5``, the condition of Theorem ``thm_rate`` (the rate); Theorem
+    ``thm_as_con`` (almost-sure convergence) needs ``beta`` in ``(1/2, 1)``, which only
+    ``netpg_lb_m16_norm_a6_b06`` (``beta = 0.6``) has. ``alpha0`` and ``M`` (an average of
+    unbiased samples) enter neither condition; the normalised step keeps them only while
+    its scale ``s_t`` stays within fixed positive bounds and its cap binds finitely often
+    (in the ``netpg_lb_m16_*`` runs ``s_t`` falls to 1e-5-1e-3 at the optimum and the cap
+    binds: ``stall/results.md``). The learned baseline is not the paper's estimator:
+    unbiased with exact beliefs, not exactly with
     inexact ones, so the ``netpg_lb*`` variants are outside the proofs.
     Balance: ``netpg_m32``, synchronous ``M = 32`` with the normalised step
     (``alpha0 = 0.05``), the pilot's least bad (-0.71 [-0.89, -0.54] after 25 CPU s;
@@ -125,6 +140,18 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
                 collector="queue", samples_per_run=8, lanes_per_run=2,
                 estimator="learned_baseline", step_rule="plain", alpha0=0.4,
                 policy_kwargs=linear, env_steps_factor=2, cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m16_norm_a4": dict(
+                collector="queue", samples_per_run=16, lanes_per_run=4,
+                estimator="learned_baseline", step_rule="normalized", alpha0=4.0,
+                baseline_warmup=4, policy_kwargs=linear, env_steps_factor=2,
+                cpu_cap_per_run=True,
+            ),
+            "netpg_lb_m16_norm_a6_b06": dict(
+                collector="queue", samples_per_run=16, lanes_per_run=4,
+                estimator="learned_baseline", step_rule="normalized", alpha0=6.0, beta=0.6,
+                baseline_warmup=4, policy_kwargs=linear, env_steps_factor=2,
+                cpu_cap_per_run=True,
             ),
         },
         "balance": {

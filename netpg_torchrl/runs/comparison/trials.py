@@ -105,7 +105,8 @@ def dropin_kwargs(settings: ComparisonSettings, algorithm: str, env: str) -> dic
 
 
 def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
-    """The legend of a drop-in variant: its collector, ``M``, lanes, step rule and ``alpha0``."""
+    """The legend of a drop-in variant: its collector, ``M``, lanes, step rule and ``alpha0``
+    (and ``beta``, ``max_grad_norm`` and ``baseline_warmup`` where not the builder's defaults)."""
     if "label" in kw:
         return str(kw["label"])
     collector = kw.get("collector", "sync")
@@ -118,6 +119,12 @@ def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
     if kw.get("estimator") is not None:
         parts.append(str(kw["estimator"]).replace("_", " "))
     parts.append(f"{kw.get('step_rule', 'normalized')} a0={kw.get('alpha0', 'default')}")
+    if kw.get("beta", 0.5) != 0.5:
+        parts.append(f"beta={kw['beta']}")
+    if kw.get("max_grad_norm") is not None:
+        parts.append(f"clip {kw['max_grad_norm']}")
+    if kw.get("baseline_warmup", 1) != 1:
+        parts.append(f"warm-up {kw['baseline_warmup']}")
     cells = (kw.get("policy_kwargs") or {}).get("num_cells")
     if cells is not None:
         parts.append("linear head" if len(cells) == 0 else f"MLP {'x'.join(map(str, cells))}")
@@ -230,6 +237,9 @@ def _dropin_trial(s: ComparisonSettings, algorithm: str, env: str, seed: int) ->
     fn = nv_dropin_fn if env == "newsvendor" else balance_fn(s.balance_max_steps, s.balance_agents)
     trainer = make_dropin_netpg(fn, n_replications=R, gamma=budget.gamma, seed=seed,
                                 verbose=False, **build)  # fmt: skip
+    # with the job queue a warm-up collect returns once some runs are ready, so
+    # ``baseline_warmup`` batches may leave a run's baseline unfitted (b = 0 at its first step)
+    warm_fits = None if trainer.baseline is None else trainer.baseline.n_fits.reshape(-1).tolist()
     driver = DropinNetPGDriver(trainer, fn, n_replications=R, budget=budget)
     factor = kw.get("env_steps_factor", 1)
     if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
@@ -260,6 +270,7 @@ def _dropin_trial(s: ComparisonSettings, algorithm: str, env: str, seed: int) ->
         "training_cpu_cap_s": run_budget.cpu_cap_s,
         "env_step_budget": run_budget.env_steps,
         "tuned": algorithm != "netpg",
+        "baseline_fits_after_warmup": warm_fits,
         **{k: (v if isinstance(v, int | float | str) else repr(v)) for k, v in kw.items()},
         "timing": "wall/CPU time of the whole batched trainer (R runs at once)",
     }
