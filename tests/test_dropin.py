@@ -376,3 +376,14 @@ def test_defaults_are_the_job_queue_with_its_samples_and_lanes(capsys):
     assert draws.collector.env.batch_size == (2, lanes_for("advantage", 2))
     sync = make_dropin_netpg(_finite_fn, collector="sync", verbose=False, **kw)
     assert type(sync.collector) is TwoHorizonCollector and sync.collector.env.batch_size == (2, 2)
+
+
+def test_step_scale_eps_is_the_floor_of_the_normalised_scale():
+    kw = dict(n_replications=2, gamma=0.6, collector="sync", samples_per_run=2, verbose=False)
+    kw["policy_kwargs"] = {"num_cells": (4,)}
+    floored = make_dropin_netpg(_finite_fn, step_scale_eps=1e3, **kw)
+    assert floored.step_scale.eps == 1e3
+    m = floored.train(2)
+    assert torch.equal(m["step_scale"], torch.full_like(m["step_scale"], 1e3))
+    free = make_dropin_netpg(_finite_fn, **kw).train(2)  # the default floor 1e-8 never binds
+    assert (free["step_scale"] < 1e2).all()

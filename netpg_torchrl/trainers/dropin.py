@@ -182,6 +182,7 @@ def make_dropin_netpg(
     beta: float = 0.5,
     step_rule: Literal["normalized", "plain"] = "normalized",
     max_grad_norm: float | None = None,
+    step_scale_eps: float = 1e-8,
     growth_warning: float | None = 10.0,
     coupled: bool = True,
     group: str | None = None,
@@ -246,6 +247,13 @@ def make_dropin_netpg(
             :mod:`netpg_torchrl.functional.schedule`).
         max_grad_norm: clip each agent's (scaled) gradient to this norm; ``None``
             (default) does not clip. Clipping biases the step whenever it binds.
+        step_scale_eps: the floor of the normalised rule's ``s_t`` (``NetPGTrainer``'s
+            ``step_scale_eps``, the ``c > 0`` of its convergence condition). At a
+            deterministic optimum ``s_t`` can fall to 1e-5-1e-3 and a rare off-argmax
+            sample then makes a step up to the cap (the newsvendor comparison's
+            ``netpg_lb_m16_*`` runs, ``benchmarks/results/baselines/stall/``); a floor of
+            the order of the early gradient norms bounds those steps by
+            ``alpha_t |g| / eps``.
         growth_warning: warn (once) when the run-averaged gradient norm jumps this many
             times above the geometric mean of its previous 4 iterations, naming the step
             size (see :class:`NetPGTrainer`); ``None`` turns it off.
@@ -492,6 +500,7 @@ def make_dropin_netpg(
         baseline_loss=baseline_loss,
         step_rule=step_rule,
         max_grad_norm=max_grad_norm,
+        step_scale_eps=step_scale_eps,
         growth_warning=growth_warning,
         consensus_rounds=consensus_rounds,
     )
