@@ -76,6 +76,12 @@ __all__ = ["JobQueueCollector"]
 
 #: step index of an idle lane's window start, record step and job end: never reached
 _NEVER = 2**62
+#: the per-lane job fields (rows of JobQueueCollector._lane_fields; lane_t1, lane_rec and
+#: lane_need are rows 1-3)
+_LANE_FIELDS = (
+    "lane_job", "lane_t1", "lane_rec", "lane_need", "lane_t0",
+    "lane_row", "lane_acc", "lane_negorg", "lane_sample", "lane_jobidx",
+)  # fmt: skip
 
 
 class JobQueueCollector(TwoHorizonCollector):
@@ -107,6 +113,14 @@ class JobQueueCollector(TwoHorizonCollector):
         busy_lane_steps, lane_steps: lane-steps that ran a job, and all lane-steps
             computed (their ratio is the lane utilisation).
         idle_lane_steps: lane-steps of runs that were not in progress.
+        host_schedule: ``True`` (default): the steps at which each job records ``s_T1``
+            and ends are known when the job starts (its horizons are drawn), so they are
+            kept on the host and the loop reads them from there instead of comparing the
+            lane tensors at every step. From the first lane that ends by a termination or
+            truncation (jobs that end early) until the next :meth:`restart`, the events
+            are read from the lane tensors. Both give the same batches, draw for draw
+            (``tests/test_pipeline_fast.py``); ``False`` (read at the next restart) always
+            reads the tensors.
     """
 
     asynchronous = True
@@ -177,9 +191,14 @@ class JobQueueCollector(TwoHorizonCollector):
         self._td: TensorDictBase | None = None
         self._buffers_ready = False
         # lane-step counters over the collector's life (kept by restart())
-        self._busy = torch.zeros((), dtype=torch.int64, device=dev)
+        self._busy = 0
         self._steps = torch.zeros((), dtype=torch.int64, device=dev)
         self._idle = torch.zeros((), dtype=torch.int64, device=dev)
+        #: steps taken since the collector was built: the clock of the lanes' event times
+        self._clock = 0
+        #: the host-side event schedule (see _assign) is used; False once a lane has ended by
+        #: a termination or truncation, after which events are read from the lane tensors
+        self.host_schedule = True
 
     # ------------------------------------------------------------------ layout
     def _check_batch(self, bs: torch.Size, estimator: str) -> None:
@@ -201,15 +220,31 @@ class JobQueueCollector(TwoHorizonCollector):
         nb = len(rep) + 1
         n_agents = self.env.full_action_spec[_as_tuple(self.action_key)].shape[nb]
         dtype = self.env.full_reward_spec[_as_tuple(self.reward_key)].dtype
-        zl = torch.zeros(*rep, s, dtype=torch.int64, device=dev)
-        self.lane_job = zl - 1  # -1: idle
-        self.lane_k = zl.clone()  # steps the lane has taken in its job
-        # where the job's return window starts (T1, or 0), the step at which a main job
-        # records s_T1 (T1), the steps the job takes; _NEVER on idle lanes
-        self.lane_t1 = zl + _NEVER
-        self.lane_rec = zl + _NEVER
-        self.lane_need = zl + _NEVER
-        self.lane_acc = zl + self.n_runs * m * w  # the lane's row of acc (the dummy when idle)
+        # Per-lane job fields, rows of one int64 [F, R * S] tensor (a job start writes all of
+        # them with one index_copy_), each also an attribute [*R, S] viewing its row:
+        # lane_job, the job (-1: idle); lane_t0, the clock at which it started (its step k
+        # is clock - lane_t0); lane_t1, where its return window starts (T1, or 0);
+        # lane_rec, the step at which a main job records s_T1 (T1); lane_need, the steps
+        # the job takes; lane_row, the job's row of acc; lane_acc, the row the lane adds its
+        # rewards to (the job's from its window's start, else the dummy); lane_negorg, minus
+        # the clock at which the window starts; lane_sample, the job's sample row
+        # (run * M + m); lane_jobidx, its flat index into the [*R, M * W] job buffers.
+        # lane_t1 / lane_rec / lane_need are _NEVER on idle lanes whenever the host-side
+        # schedule is off (see _end_jobs); the others are only read for busy lanes.
+        dummy = self.n_runs * m * w
+        init = {"lane_job": -1, "lane_t1": _NEVER, "lane_rec": _NEVER, "lane_need": _NEVER}
+        init.update(lane_row=dummy, lane_acc=dummy, lane_negorg=-_NEVER)
+        self._lane_fields = torch.stack(
+            [torch.full((self.n_runs * s,), init.get(f, 0), dtype=torch.int64, device=dev)
+             for f in _LANE_FIELDS]
+        )  # fmt: skip
+        for f, row in zip(_LANE_FIELDS, self._lane_fields):
+            setattr(self, f, row.view(*rep, s))
+        self._n_busy = 0  # lanes running a job
+        # host-side schedule: clock -> flat lanes that reach their T1 / end their job then
+        self._rec_at: dict[int, list[int]] = {}
+        self._end_at: dict[int, list[int]] = {}
+        self._scheduled = self.host_schedule
         self._pow = torch.ones(1, dtype=dtype, device=dev)  # gamma^(k/2), k < len - 1; then 0
         self.fresh = torch.ones(*rep, s, dtype=torch.bool, device=dev)
         self._ended = torch.zeros(*rep, s, dtype=torch.bool, device=dev)  # done, not yet reset
@@ -235,13 +270,15 @@ class JobQueueCollector(TwoHorizonCollector):
         keys = [*self.policy.in_keys, self.action_key]
         lane = td.select(*keys, strict=False).reshape(-1)[:1]
         self.saved = lane.expand(n).clone()
+        self._saved_leaves = [(k, self.saved.get(k)) for k in self.saved.keys(True, True)]
         if self.windows > 1:
             st = td.select(*self.state_keys).reshape(-1)[:1]
             self.saved_state = st.unsqueeze(-1).expand(n, self.windows - 1).clone()
+            self._state_leaves = [(k, self.saved_state.get(k)) for k in self.state_keys]
 
     @property
     def busy_lane_steps(self) -> int:
-        return int(self._busy)
+        return self._busy
 
     @property
     def lane_steps(self) -> int:
@@ -278,41 +315,69 @@ class JobQueueCollector(TwoHorizonCollector):
         self.in_progress |= runs
 
     def _assign(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Give free lanes their run's waiting jobs; returns ``(main, value)`` lane masks."""
+        """Give free lanes their run's waiting jobs; returns ``(main, value)`` lane masks.
+
+        The job fields of the lanes that take a job are written in place through flat
+        views, indexed by those lanes only, and the clock times at which they record
+        ``s_T1`` and end their jobs (both known now: the horizons were drawn when the
+        iteration began) go to the host-side schedule, read back with one transfer.
+        """
         free = self.lane_job < 0
         none = torch.zeros_like(free)
         if not (bool(self.pending.any()) and bool(free.any())):
             return none, none
-        j, w = self.pending.shape[-1], self.windows
+        j, w, m = self.pending.shape[-1], self.windows, self.samples_per_run
         key = torch.where(self.pending, self.prio, _NEVER)
         order = key.argsort(dim=-1, stable=True)  # waiting jobs first, in _priorities' order
         rank = free.cumsum(-1) - 1
         take = free & (rank < self.pending.sum(-1, keepdim=True))
         job = order.gather(-1, rank.clamp(0, j - 1))
-        taken = torch.zeros_like(self.pending, dtype=torch.int64).scatter_add_(
-            -1, job, take.to(torch.int64)
-        )
-        self.pending &= taken == 0
-        self.lane_job = torch.where(take, job, self.lane_job)
-        sample, window = job // w, job % w
-        t1 = self.t1.gather(-1, sample)
-        t2 = self.t2.flatten(-2).gather(-1, job)
-        is_main = window == 0
-        need = torch.where(is_main, t1 + t2 + 1, t2 + 1)
-        if bool((take & (need > self.max_steps)).any()):
-            raise RuntimeError(
-                f"a job of {int(need[take].max())} steps exceeds max_steps={self.max_steps}."
-            )
-        self.lane_k = torch.where(take, 0, self.lane_k)
-        self.lane_t1 = torch.where(take, torch.where(is_main, t1, 0), self.lane_t1)
-        self.lane_rec = torch.where(take, torch.where(is_main, t1, _NEVER), self.lane_rec)
-        self.lane_need = torch.where(take, need, self.lane_need)
-        self.lane_acc = torch.where(take, self._run_of_lane * j + job, self.lane_acc)
-        longest = int(need[take].max()) if bool(take.any()) else 0
+        lanes = take.view(-1).nonzero().squeeze(-1)  # flat lanes that take a job
+        if lanes.numel() == 0:
+            return none, none
+        job_l = job.view(-1).index_select(0, lanes)
+        run_l = self._run_of_flat_lane.index_select(0, lanes)
+        sample_l = run_l * m + job_l // w  # the sample's row
+        jobidx_l = run_l * j + job_l  # the job's flat index (and acc row)
+        is_main_l = (job_l % w) == 0
+        t1_l = self.t1.view(-1).index_select(0, sample_l)
+        t2_l = self.t2.view(-1).index_select(0, jobidx_l)
+        need_l = torch.where(is_main_l, t1_l + t2_l + 1, t2_l + 1)
+        win_l = torch.where(is_main_l, t1_l, 0)  # the window's first step
+        # one transfer: the lanes, their lengths and their T1 (-1 for value jobs)
+        host = torch.stack([lanes, need_l, torch.where(is_main_l, t1_l, -1)]).tolist()
+        longest = max(host[1])
+        if longest > self.max_steps:
+            raise RuntimeError(f"a job of {longest} steps exceeds max_steps={self.max_steps}.")
+        self.pending.view(-1).index_fill_(0, jobidx_l, False)
+        clock = self._clock
+        dummy = self.acc.shape[0] - 1
+        fields = {
+            "lane_job": job_l,
+            "lane_t0": torch.full_like(job_l, clock),
+            "lane_t1": win_l,
+            "lane_rec": torch.where(is_main_l, t1_l, _NEVER),
+            "lane_need": need_l,
+            "lane_row": jobidx_l,
+            # main jobs add to the dummy until their T1 step (see _run_until_ready)
+            "lane_acc": torch.where(is_main_l, dummy, jobidx_l),
+            "lane_negorg": -(win_l + clock),
+            "lane_sample": sample_l,
+            "lane_jobidx": jobidx_l,
+        }
+        self._lane_fields.index_copy_(1, lanes, torch.stack([fields[f] for f in _LANE_FIELDS]))
+        self._n_busy += len(host[0])
+        if self._scheduled:
+            rec_at, end_at = self._rec_at, self._end_at
+            for lane, need, t1 in zip(*host):
+                end_at.setdefault(clock + need - 1, []).append(lane)
+                if t1 >= 0:
+                    rec_at.setdefault(clock + t1, []).append(lane)
         if longest >= self._pow.shape[0]:  # the window weights gamma^(k/2), then a 0
-            k = torch.arange(2 * longest + 1, dtype=torch.float64, device=need.device)
+            k = torch.arange(2 * longest + 1, dtype=torch.float64, device=job.device)
             pw = torch.exp(k * math.log(self.gamma**0.5)).to(self._pow.dtype)
             self._pow = torch.cat([pw, pw.new_zeros(1)])
+        is_main = (job % w) == 0
         return take & is_main, take & ~is_main
 
     # ------------------------------------------------------------ env resets
@@ -348,13 +413,12 @@ class JobQueueCollector(TwoHorizonCollector):
             state = td.select(*self.state_keys)  # the lanes' own states
             return self._reset_lanes(td, mask, state, merged=True, inplace=True)
         w = self.windows
-        job = self.lane_job.clamp_min(0)
-        sample, window = job // w, (job % w - 1).clamp_min(0)
+        window = (self.lane_job % w - 1).clamp_min(0)
         # flat row of the saved [R' * M, W - 1] states: the lane's sample and value window
-        flat = ((self._run_of_lane * self.samples_per_run + sample) * (w - 1) + window).view(-1)
+        flat = (self.lane_sample * (w - 1) + window).view(-1)
         state = {}
-        for key in self.state_keys:
-            saved = self.saved_state.get(key).flatten(0, 1).index_select(0, flat)
+        for key, leaf in self._state_leaves:
+            saved = leaf.flatten(0, 1).index_select(0, flat)
             own = td.get(key)
             state[key] = _where_t(value, saved.view(own.shape), own)
         # state is the lanes' own outside `value`: no second merge; td is dropped by the loop
@@ -412,9 +476,9 @@ class JobQueueCollector(TwoHorizonCollector):
         target = max(1, math.ceil(self.ready_fraction * n_prog))
         td = self._td
         plan, nr = self.truncation_plan, len(self.replication_shape)
-        dummy = self.acc.shape[0] - 1
         step_mdp_ = _step_mdp(self.env, self._step_kwargs)
         none = torch.zeros_like(self.fresh)
+        acc_row, negorg = self.lane_acc.view(-1), self.lane_negorg.view(-1)
         ready = self._ready()
         n_ready, t = int(ready.sum()), 0
         # host-side flags of steps where nothing can happen, each read from a tensor the
@@ -434,8 +498,19 @@ class JobQueueCollector(TwoHorizonCollector):
                 self.fresh &= ~value
                 td = self._restore(td, value, none)
             t += 1
-            busy = self.lane_job >= 0
-            k = self.lane_k
+            clock = self._clock
+            # main jobs at their T1 step (k == T1): their rewards go to their own row from
+            # this step on (before it, to the dummy row)
+            if self._scheduled:
+                hit = self._rec_at.pop(clock, None)
+                if hit is not None:
+                    hit = torch.tensor(hit, dtype=torch.int64, device=acc_row.device)
+            else:
+                k = clock - self.lane_t0
+                hit = (k == self.lane_rec).view(-1).nonzero().squeeze(-1)
+                hit = hit if hit.numel() else None
+            if hit is not None:
+                acc_row.index_copy_(0, hit, self.lane_row.view(-1).index_select(0, hit))
             td = self._act(td)
             if self.saved is None:
                 self._alloc_saved(td)
@@ -444,34 +519,44 @@ class JobQueueCollector(TwoHorizonCollector):
                 self.fresh.zero_()
                 any_fresh = False
             r = self._agent_reward(td)  # [*R, S, N, 1]
-            # the hat Q / hat V windows of eq. eq_r_info: k - T1 = 0 .. T2 (main), k = 0 .. T2
-            # (idle lanes: T1 = _NEVER, never in a window)
-            off = k - self.lane_t1
-            in_win = off >= 0
-            last = self._pow.shape[0] - 1
-            wt = self._pow[torch.where(in_win, off, last).clamp_max_(last)]  # 0 outside
-            idx = torch.where(in_win, self.lane_acc, dummy).reshape(-1)
-            contrib = r * wt.view(*wt.shape, 1, 1)
-            self.acc.index_add_(0, idx, contrib.reshape(-1, *r.shape[nr + 1 :]))
+            # the hat Q / hat V windows of eq. eq_r_info: weight gamma^(j/2) at the window's
+            # step j = clock - (window start) = 0 .. T2; lanes outside a window add to the
+            # dummy row (with any weight)
+            pos = (negorg + clock).clamp_(0, self._pow.shape[0] - 1)
+            wt = self._pow.index_select(0, pos).view(*r.shape[: nr + 1], 1, 1)
+            contrib = r * wt
+            self.acc.index_add_(0, acc_row, contrib.reshape(-1, *r.shape[nr + 1 :]))
             term, trunc = self._lane_end(td)
-            any_ended = bool((term | trunc).any())
+            any_ended = bool(term.any()) or bool(trunc.any())
             # score inputs, r(s_T1, a_T1), s_T1 and s_{T1+1} of main jobs at T1
-            hit = (k == self.lane_rec).reshape(-1).nonzero().squeeze(-1)  # lanes, flat
-            if hit.numel():
+            if hit is not None:
                 self._record_t1(td, hit, r, term)
-            k1 = k + 1
-            complete = k1 >= self.lane_need
-            end, continued = complete, none
-            if any_ended:
-                continued = trunc & busy if plan.continue_lanes else none
-                end = complete | (busy & (term | (trunc & ~continued)))
-            ended = end.reshape(-1).nonzero().squeeze(-1)  # lanes, flat
-            if ended.numel():
-                self._end_jobs(ended, complete, term, k)
+            n_busy = self._n_busy
+            continued = none
+            if any_ended and self._scheduled:
+                self._drop_schedule()  # a lane ended by the env: the schedule may be stale
+            if self._scheduled:
+                ended = self._end_at.pop(clock, None)
+                if ended is not None:
+                    ended = torch.tensor(ended, dtype=torch.int64, device=acc_row.device)
+                    self._end_jobs(ended)
+            else:
+                complete = clock + 1 - self.lane_t0 >= self.lane_need
+                end = complete
+                if any_ended:
+                    busy = self.lane_job >= 0
+                    continued = trunc & busy if plan.continue_lanes else none
+                    end = complete | (busy & (term | (trunc & ~continued)))
+                ended = end.view(-1).nonzero().squeeze(-1)  # lanes, flat
+                if ended.numel():
+                    self._end_jobs(ended, complete, term, clock)
+                else:
+                    ended = None
+            if ended is not None:
                 ready = self._ready()
                 n_ready = int(ready.sum())
-            self.lane_k = k1
-            self._busy += busy.sum()
+            self._busy += n_busy
+            self._clock = clock + 1
             td = step_mdp_(td)
             if any_ended:
                 # the lanes flagged done now (a continued truncation is restored below)
@@ -494,54 +579,77 @@ class JobQueueCollector(TwoHorizonCollector):
 
         ``hit``: the flat indices of the lanes at their main job's ``T1`` step.
         """
-        w, m, nb = self.windows, self.samples_per_run, td.batch_dims
-        rows = self._run_of_flat_lane.index_select(0, hit) * m + (
-            self.lane_job.view(-1).index_select(0, hit) // w
-        )  # the lanes' samples
-        _put(self.saved, rows, td, hit, nb)
+        w, nb = self.windows, td.batch_dims
+        rows = self.lane_sample.view(-1).index_select(0, hit)  # the lanes' samples
+        for key, leaf in self._saved_leaves:
+            leaf.index_copy_(0, rows, td.get(key).flatten(0, nb - 1).index_select(0, hit))
         self.reward_t1.index_copy_(0, rows, r.flatten(0, nb - 1).index_select(0, hit))
         if w == 1:
             return
-        _put(self.saved_state, (rows, 0), td, hit, nb, self.state_keys)
+        nxt = td.get("next") if w > 2 else None
+        for key, leaf in self._state_leaves:
+            leaf.select(1, 0).index_copy_(
+                0, rows, td.get(key).flatten(0, nb - 1).index_select(0, hit)
+            )
+            if w > 2:
+                src = nxt.get(key).flatten(0, nb - 1).index_select(0, hit)
+                leaf.select(1, 1).index_copy_(0, rows, src)
         first = rows * w  # the sample's main job in the flat [*R * M * W] job buffers
         self.pending.view(-1).index_fill_(0, first + 1, True)
         if w > 2:
-            _put(self.saved_state, (rows, 1), td.get("next"), hit, nb, self.state_keys)
             # s_{T1+1} terminal: hat V(s_{T1+1}) = 0 and the TD job is not run
             alive = ~term.reshape(-1).index_select(0, hit)
             self.pending.view(-1).index_copy_(0, first + 2, alive)
             self.done_job.view(-1).index_copy_(0, first + 2, ~alive)
 
-    def _end_jobs(self, ended, complete, term, k) -> None:
+    def _end_jobs(self, ended, complete=None, term=None, clock=None) -> None:
         """Free the lanes ``ended`` (flat indices); mark their jobs done and their samples
         invalid or cut.
 
         Writes in place through flat views of the ``[*R, S]`` lane and ``[*R, M, W]`` job
-        buffers, indexed by the few lanes that ended (a handful per step).
+        buffers, indexed by the few lanes that ended (a handful per step). Without
+        ``complete`` (the host-side schedule: no lane ended by the env since the lanes'
+        jobs began) every job in ``ended`` is complete: no sample is invalid or cut.
         """
-        w, m = self.windows, self.samples_per_run
-        job = self.lane_job.view(-1).index_select(0, ended)
-        run = self._run_of_flat_lane.index_select(0, ended)
-        row = run * m + job // w  # the lane's sample
-        self.done_job.view(-1).index_fill_(0, run * (m * w) + job, True)
-        # a main job that ended before its T1 step has no s_T1: invalid, no value jobs
-        t1 = self.lane_t1.view(-1).index_select(0, ended)
-        early = (job % w == 0) & (k.view(-1).index_select(0, ended) < t1)
-        # a job cut by a truncation it could not continue (not a termination)
-        lost = ~(complete.view(-1) | term.view(-1)).index_select(0, ended)
-        flagged = early | lost
-        if bool(flagged.any()):
-            drop = early if self.truncation_plan.naive else flagged
-            self.valid.view(-1).index_fill_(0, row.masked_select(early), False)
-            self.cut.view(-1).index_fill_(0, row.masked_select(lost), True)
-            # the sample is not used: its value jobs need not run
-            dropped = row.masked_select(drop)
-            self.pending.view(-1, w).index_fill_(0, dropped, False)
-            self.done_job.view(-1, w).index_fill_(0, dropped, True)
+        w = self.windows
+        self.done_job.view(-1).index_fill_(
+            0, self.lane_jobidx.view(-1).index_select(0, ended), True
+        )
+        if complete is not None:
+            job = self.lane_job.view(-1).index_select(0, ended)
+            row = self.lane_sample.view(-1).index_select(0, ended)  # the lane's sample
+            # a main job that ended before its T1 step has no s_T1: invalid, no value jobs
+            t1 = self.lane_t1.view(-1).index_select(0, ended)
+            k = clock - self.lane_t0.view(-1).index_select(0, ended)
+            early = (job % w == 0) & (k < t1)
+            # a job cut by a truncation it could not continue (not a termination)
+            lost = ~(complete.view(-1) | term.view(-1)).index_select(0, ended)
+            flagged = early | lost
+            if bool(flagged.any()):
+                drop = early if self.truncation_plan.naive else flagged
+                self.valid.view(-1).index_fill_(0, row.masked_select(early), False)
+                self.cut.view(-1).index_fill_(0, row.masked_select(lost), True)
+                # the sample is not used: its value jobs need not run
+                dropped = row.masked_select(drop)
+                self.pending.view(-1, w).index_fill_(0, dropped, False)
+                self.done_job.view(-1, w).index_fill_(0, dropped, True)
+        self._n_busy -= ended.numel()
         self.lane_job.view(-1).index_fill_(0, ended, -1)
-        for name in ("lane_t1", "lane_rec", "lane_need"):
-            getattr(self, name).view(-1).index_fill_(0, ended, _NEVER)
         self.lane_acc.view(-1).index_fill_(0, ended, self.acc.shape[0] - 1)
+        if complete is not None:
+            # the lane tensors' event steps: never on an idle lane (the host-side schedule
+            # has no use for them; _drop_schedule sets them when it is turned off)
+            self._lane_fields[1:4].index_fill_(1, ended, _NEVER)
+
+    def _drop_schedule(self) -> None:
+        """Turn the host-side schedule off: events are read from the lane tensors from now on.
+
+        Idle lanes get ``_NEVER`` event steps (under the schedule they keep the last job's)."""
+        self._scheduled = False
+        self._rec_at.clear()
+        self._end_at.clear()
+        idle = (self.lane_job < 0).view(1, -1)
+        self._lane_fields[1:4] = torch.where(idle, _NEVER, self._lane_fields[1:4])
 
     def _output(self, ready: torch.Tensor) -> TensorDictBase:
         rep, m, w = self.replication_shape, self.samples_per_run, self.windows
@@ -599,15 +707,6 @@ def _priorities(t1: torch.Tensor, t2: torch.Tensor) -> torch.Tensor:
         big - 1 - need,
     )
     return key.flatten(-2)
-
-
-def _put(
-    buffer: TensorDictBase, index, td: TensorDictBase, lanes: torch.Tensor, nb: int, keys=None
-):
-    """``buffer[index] = td[lanes]`` leaf by leaf over ``keys`` (default: the buffer's), with
-    ``lanes`` flat indices into ``td``'s ``nb`` batch dims."""
-    for key in buffer.keys(True, True) if keys is None else keys:
-        buffer.get(key)[index] = td.get(key).flatten(0, nb - 1).index_select(0, lanes)
 
 
 def _step_mdp(env: EnvBase, kwargs: dict):

@@ -164,18 +164,43 @@ def _gather_log_prob(logits: torch.Tensor, action: torch.Tensor) -> torch.Tensor
     return logp.gather(-1, action.unsqueeze(-1)).squeeze(-1)
 
 
+#: how close the fast CDF of :func:`sample_categorical` may come to the uniform before the
+#: draw is redone with ``torch.softmax``'s CDF (see there)
+CDF_GUARD = 1e-5
+
+
 def sample_categorical(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
     """One draw per row by inverse CDF: a single uniform per sample from ``generator``.
 
     Returns the number of CDF entries below the uniform ``u``, i.e. the first ``k`` with
     ``cdf_k >= u`` (capped at ``K - 1`` for a ``u`` above a CDF that sums to just under
-    one). The CDF is that of ``torch.softmax``, kept on purpose: a hand-written softmax
-    (``exp`` of the max-shifted logits over their sum) draws ~2.8x faster on CPU for
-    small ``K`` (``benchmarks/acting_cost.py``, newsvendor logits ``[100, 2, 5, 5]``), but
-    it rounds differently from torch's kernel in a third of the entries and changed 4 of
-    2e7 draws there, after which a seeded run follows another trajectory.
+    one). The CDF is that of ``torch.softmax`` over the last dim, kept on purpose: a
+    hand-written softmax (``exp`` of the max-shifted logits over their sum) draws ~2.8x
+    faster on CPU for small ``K`` (``benchmarks/acting_cost.py``, newsvendor logits
+    ``[100, 2, 5, 5]``), but it rounds differently from torch's kernel in a third of the
+    entries and changed 4 of 2e7 draws there, after which a seeded run follows another
+    trajectory.
+
+    **Fast path, same draws.** For float32 / float64 logits the CDF is first computed on
+    the transposed rows (``torch.softmax`` over dim 0 of ``[K, rows]``: another kernel,
+    about 5x faster for ``K = 5`` on the CPU, whose values may differ from the last-dim
+    kernel's in the last bits). Both are the softmax of the same logits, each entry
+    within a few ulps (relative) of the exact value, so the two CDFs differ by less than
+    ``1e-6`` (measured at most ``1.2e-7``, 1 ulp of 1.0, on 4e6 rows; ``tests/
+    test_pipeline_fast.py``). Where every entry of the fast CDF is more than
+    :data:`CDF_GUARD` ``= 1e-5`` from its row's ``u``, each comparison ``cdf_k < u``
+    therefore has the same outcome for both and the draw is the one ``torch.softmax``'s
+    CDF gives; otherwise (a few percent of the newsvendor's steps, or a NaN / infinite
+    entry) the whole batch is redrawn from ``torch.softmax``'s CDF with the same ``u``.
+    Either way the draws, and ``generator``'s state, are those of the plain computation.
     """
-    probs = torch.softmax(logits, dim=-1)
     u = torch.rand(logits.shape[:-1], generator=generator, device=logits.device, dtype=logits.dtype)
+    k = logits.shape[-1]
+    if logits.dtype in (torch.float32, torch.float64) and logits.numel():
+        rows = logits.reshape(-1, k).t()  # [K, rows]
+        d = torch.softmax(rows, 0).cumsum(0) - u.reshape(1, -1)
+        if bool((d.abs() > CDF_GUARD).all()):  # False on NaN: then the plain draw
+            return (d < 0).sum(0).view(u.shape).clamp_max(k - 1)
+    probs = torch.softmax(logits, dim=-1)
     idx = (probs.cumsum(-1) < u.unsqueeze(-1)).sum(-1)
-    return idx.clamp_max(logits.shape[-1] - 1)
+    return idx.clamp_max(k - 1)

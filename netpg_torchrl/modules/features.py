@@ -49,10 +49,13 @@ class InventoryLinearFeatures(nn.Module):
         lanes = _split_lanes(obs, rep, "('agents', 'inventory')", params.batch_size[-1])
         agent_dims = params.batch_dims - n_rep_dims
         theta = theta.reshape(*rep, *([1] * len(lanes)), *theta.shape[n_rep_dims:])
-        s = obs[..., 0]  # [*R, *L, N]
+        # s_j repeated over the K actions: the product then broadcasts only over the holder
+        # dim (the CPU kernel is about 2x slower when the innermost dim broadcasts too);
+        # the same multiply-add on the same values
+        s = obs[..., 0].unsqueeze(-1).expand(*obs.shape[:-1], theta.shape[-2]).contiguous()
         if agent_dims == 2:
-            s = s.unsqueeze(-2)  # aligned with the owner dim
-        return theta[..., 0] + theta[..., 1] * s.unsqueeze(-1)
+            s = s.unsqueeze(-3)  # aligned with the owner dim
+        return theta[..., 0] + theta[..., 1] * s
 
 
 class MLPFeatures(nn.Module):

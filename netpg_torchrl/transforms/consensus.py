@@ -38,6 +38,7 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictParams
 from tensordict.utils import NestedKey
 from torchrl.envs.transforms import Transform
 
@@ -431,6 +432,8 @@ class ConsensusTransform(Transform):
         # (step key, dtype, device) -> NeighborTable; a plain dict, not state: it is a
         # function of the graph and the rule and rebuilt on demand.
         self._tables: dict[tuple, NeighborTable] = {}
+        # (dtype, device) -> (dense W of every phase [period, N, N], min and max degree D)
+        self._phase_weights: dict[tuple, tuple[torch.Tensor, int, int]] = {}
         self.register_buffer("step_count", torch.zeros((), dtype=torch.int64))
         n = graph.n_agents
         probe = torch.stack([complete_adjacency(n), star_adjacency(n)])
@@ -467,8 +470,50 @@ class ConsensusTransform(Transform):
         return self.weights(step, dtype=self._dtype_of(copies))
 
     def clear_cache(self) -> None:
-        """Drop the cached neighbour tables (after editing the graph in place)."""
+        """Drop the cached neighbour tables and weights (after editing the graph in place)."""
         self._tables.clear()
+        self._phase_weights.clear()
+
+    def _dense_by_phase(self, step, dtype, device) -> torch.Tensor | None:
+        """``weights(step)`` ``[*S, N, N]`` for a tensor of steps, read from a per-phase table.
+
+        For a cyclic graph with a ``period`` and a built-in rule, where ``mix`` would
+        use the dense form at ``step``: the rules compute each ``W`` from its own
+        adjacency row by row, so ``weights(arange(period))[step % period]`` holds the
+        same values as ``weights(step)`` (``tests/test_pipeline_fast.py``) without
+        rebuilding the adjacencies and weights of every run at every call. ``None``
+        elsewhere (the caller computes them): an int step, a random or non-cyclic graph,
+        a user rule, the sparse form, or ``mixing="auto"`` on a graph whose phases do not
+        all pick the same form.
+        """
+        g = self.graph
+        if not (
+            isinstance(step, torch.Tensor)
+            and step.ndim > 0
+            and g.period is not None
+            and g.cyclic
+            and self._rule_takes_dtype
+            and self.mixing != "sparse"
+        ):
+            return None
+        if step.dtype.is_floating_point or step.dtype.is_complex or step.dtype == torch.bool:
+            return None  # the graph's adjacency() raises the error naming the dtype
+        if bool((step < 0).any()):
+            return None  # ... and the one naming the negative step
+        key = (dtype, device)
+        entry = self._phase_weights.get(key)
+        if entry is None:
+            phases = torch.arange(g.period, dtype=torch.int64)
+            table = self.weights(phases, dtype=dtype).to(device=device)
+            degrees = [self._table_at(p, dtype, device).degree for p in range(g.period)]
+            entry = (table, min(degrees), max(degrees))
+            self._phase_weights[key] = entry
+        table, d_min, d_max = entry
+        if self.mixing == "auto":
+            n = g.n_agents
+            if prefer_sparse(n, d_min) or prefer_sparse(n, d_max):
+                return None
+        return table[(step % g.period).to(table.device)]
 
     def _table_at(self, t: int, dtype: torch.dtype | None, device) -> NeighborTable:
         """The cached table of one step of a periodic graph (built on first use)."""
@@ -538,9 +583,12 @@ class ConsensusTransform(Transform):
         self, copies: TensorDictBase, step: int | torch.Tensor | None
     ) -> torch.Tensor | NeighborTable:
         """Dense weights or a neighbour table for this call, per ``mixing``."""
+        dtype, device = self._dtype_of(copies), copies.device
+        dense = self._dense_by_phase(step, dtype, device)
+        if dense is not None:
+            return dense
         if self.mixing == "dense":
             return self._weights_for(copies, step)
-        dtype, device = self._dtype_of(copies), copies.device
         if self.graph.period is None:
             # Random graph: draw W once, and mix with it in either form.
             w = self.weights(step, dtype=dtype)
@@ -649,6 +697,10 @@ class ConsensusTransform(Transform):
             )
         with torch.no_grad():
             selected = self._selected(tensordict)
+            if isinstance(selected, TensorDictParams):
+                # the same tensors as plain ones: TensorDictParams' method wrappers cost
+                # ~0.2 ms per call (an inspect.signature each); values are copied back below
+                selected = selected.data
             self._check_finite(selected, check_finite)
             mixed = consensus_td(selected, self._mixer(selected, step))
             if replications is not None:
