@@ -1,8 +1,10 @@
 """Nash gap of drop-in NetPG on random finite Markov potential games (coupled and independent).
 
 Runs :func:`examples.finite_mpg_netpg.train` (the example's own loop, same defaults:
-a larger batch in the first iterations, ``M_t = max(128, 16384 t^(-1.5))``, and 40
-consensus rounds per iteration on the complete graph for coupled policies) on
+``M_1 = 16384`` samples per run for the first 12 iterations, then
+``M_t = max(4096, 16384 (t/12)^(-1.8))``, ``alpha0=2, beta=0.9`` normalised steps, the
+job-queue collector with every run stepped together, and 40 consensus rounds per
+iteration on the complete graph for coupled policies) on
 
 * the main game, ``N=8, S=2, K=4`` (``--main-time`` CPU seconds per kind), and
 * larger games (``--games``, ``--large-time`` CPU seconds per game and kind, with
@@ -19,13 +21,15 @@ prints the gap as it goes, and writes to ``--out`` (default ``benchmarks/results
   against CPU seconds for every game (mean over runs, band: min to max over runs).
 
     python benchmarks/finite_mpg.py                                   # full: 600 CPU s per kind + larger games
-    python benchmarks/finite_mpg.py --games --main-time 200 --jobs 2 --out benchmarks/results/finite_mpg/warmup
-                                                                      # the committed warmup/ results
+    python benchmarks/finite_mpg.py --games --out benchmarks/results/finite_mpg/queue_plateau
+                                                                      # the committed queue_plateau/ results
     python benchmarks/finite_mpg.py --main-time 60 --large-time 20 --games 4x2x2   # smoke
 
-Why coupled runs stay above the target (the estimator's SNR per iteration, the largest
-logit, and the non-Nash stationary point three of four runs converge to) is measured in
-``benchmarks/results/finite_mpg/diagnosis/`` (``results.md`` there, with its scripts).
+Why coupled runs stayed above the target with the former defaults (the estimator's SNR
+per iteration, the largest logit, and the non-Nash stationary point three of four runs
+converged to) is measured in ``benchmarks/results/finite_mpg/diagnosis/`` (``results.md``
+there, with its scripts); what changed since, in ``benchmarks/results/finite_mpg/queue_plateau/``.
+The ``--large-extra`` default was chosen for the former defaults and not re-measured.
 
 The time limits are CPU seconds of the process that trains (``time.process_time``),
 so that a shared machine's load does not change how much training a run gets; wall

@@ -104,7 +104,7 @@ def test_example_switches_batches_and_reports(ex, capsys):
     out = ex.main(
         ["--n-agents", "3", "--n-states", "2", "--n-actions", "2", "--replications", "2",
          "--samples-per-run", "2", "--warmup-samples", "8", "--iterations", "4",
-         "--eval-every", "1", "--consensus-rounds", "3"]
+         "--eval-every", "1", "--consensus-rounds", "3", "--warmup-plateau", "0"]
     )  # fmt: skip
     rows = out["rows"]
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3, 4]

@@ -32,9 +32,9 @@ class FiniteMarkovPotentialGame(EnvBase):
 
     Keys: ``("agents", "observation")`` one-hot state ``[*B, N, S]``, root ``"state"``
     int64 ``[*B]``, ``("agents", "action")`` ``[*B, N]`` in ``{0..K-1}``,
-    ``("agents", "reward")`` ``[*B, N, 1]`` (identical), done flags ``[*B, 1]`` (never
-    done). Random tables come from ``table_seed``; transitions from the env's
-    generator (``set_seed``).
+    ``("agents", "reward")`` ``[*B, N, 1]`` (identical), root ``done``, ``terminated``
+    and ``truncated`` ``[*B, 1]`` (never set: the game does not end). Random tables
+    come from ``table_seed``; transitions from the env's generator (``set_seed``).
     """
 
     _supports_set_state = True
@@ -80,6 +80,13 @@ class FiniteMarkovPotentialGame(EnvBase):
         )
         self.reward_spec = Composite(
             agents=Composite(reward=Unbounded(shape=(*b, n, 1)), shape=(*b, n)), shape=b
+        )
+        # done, terminated and truncated at the root, [*B, 1]: all three are written by
+        # _reset and _step (EnvBase's default done spec has no "truncated", which
+        # check_env_specs reports as a key of the rollout missing from the specs)
+        flag = Categorical(n=2, shape=(*b, 1), dtype=torch.bool)
+        self.done_spec = Composite(
+            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=b
         )
 
     def joint_index(self, action: torch.Tensor) -> torch.Tensor:

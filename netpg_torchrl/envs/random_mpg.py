@@ -58,7 +58,6 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical, Composite
 
 from netpg_torchrl.checks import check_int
 from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame, joint_actions
@@ -213,8 +212,8 @@ class RandomMarkovPotentialGame(FiniteMarkovPotentialGame):
     Keys as :class:`FiniteMarkovPotentialGame`: ``("agents", "observation")`` one-hot
     state ``[*B, N, S]``, root ``"state"`` int64 ``[*B]``, ``("agents", "action")``
     ``[*B, N]``, ``("agents", "reward")`` ``[*B, N, 1]`` (``r_i``, different per agent),
-    never done; reset goes to ``initial_state`` or, with ``set_state=True``, to the
-    given ``"state"``.
+    root ``done`` / ``terminated`` / ``truncated`` never set; reset goes to
+    ``initial_state`` or, with ``set_state=True``, to the given ``"state"``.
 
     Tables: :attr:`rewards` ``[S, A, N]``, :attr:`transition` ``[S, A, S]``, and
     :attr:`reward_table` = the potential ``phi`` ``[S, A]``, so that
@@ -294,15 +293,6 @@ class RandomMarkovPotentialGame(FiniteMarkovPotentialGame):
         self.gamma = tables.gamma
         self.transitions = transitions
         self.initial_state = int(initial_state)
-
-    def _make_spec(self):
-        super()._make_spec()
-        # done, terminated and truncated, all three written by _reset/_step (the
-        # parent's default done spec lacks "truncated", which check_env_specs flags).
-        flag = Categorical(n=2, shape=(*self.batch_size, 1), dtype=torch.bool)
-        self.done_spec = Composite(
-            done=flag, terminated=flag.clone(), truncated=flag.clone(), shape=self.batch_size
-        )
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict.get("state")

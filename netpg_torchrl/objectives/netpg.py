@@ -15,6 +15,7 @@ from torchrl.objectives.utils import _reduce
 from netpg_torchrl.collectors.horizons import check_gamma
 from netpg_torchrl.collectors.two_horizon import Estimator
 from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
+from netpg_torchrl.functional.score import coupled_holder_score
 
 __all__ = ["NetPGLoss", "estimate_return"]
 
@@ -80,6 +81,13 @@ class NetPGLoss(LossModule):
             (``len(R)``). Default: what the policy declares (``policy.replication_dims``,
             i.e. the copies' ``[*R, N, N]``); for a policy that declares none, every
             batch dim of the input is a run.
+        closed_form_score: score a coupled :class:`~netpg_torchrl.modules.CoupledCategoricalHead`
+            in closed form (:func:`_holder_log_prob_sum`: the same value and gradient up to
+            float rounding, about 3.7x cheaper for 8 agents; any other policy is scored by its
+            own ``holder_log_prob_sum`` either way). Off by default, so that a seeded run stays
+            bit-identical to the decentralised runtime's (``tests/test_distributed.py``), which
+            scores by autograd; settable after construction (``trainer.loss.closed_form_score =
+            True``, as ``examples/finite_mpg_netpg.py`` does).
 
     Several samples per run: when the input has batch ``[*R, *M]`` with extra dims
     ``M`` after the replication dims ``R`` (env batch ``[*R, *M, L]``), the ``M``
@@ -130,6 +138,7 @@ class NetPGLoss(LossModule):
         group: str | None = None,
         reduction: Reduction | None = None,
         replication_dims: int | None = None,
+        closed_form_score: bool = False,
     ):
         if not callable(getattr(policy, "holder_log_prob_sum", None)):
             raise TypeError(
@@ -168,6 +177,7 @@ class NetPGLoss(LossModule):
             "scale", torch.tensor(gradient_scale(self.gamma, unbiased_scale), dtype=torch.float64)
         )
         self.subtract_baseline = bool(subtract_baseline)
+        self.closed_form_score = bool(closed_form_score)
         self.reduction = reduction
         self.replication_dims = None if replication_dims is None else int(replication_dims)
         if group is not None:
@@ -241,7 +251,10 @@ class NetPGLoss(LossModule):
         if self.subtract_baseline:
             r_hat = r_hat - _get(tensordict, keys.baseline).detach()
         r_hat = r_hat.squeeze(-1) if r_hat.ndim > 1 and r_hat.shape[-1] == 1 else r_hat
-        score = self.policy.holder_log_prob_sum(tensordict)  # [*R, *M, N_h]
+        if self.closed_form_score:
+            score = _holder_log_prob_sum(self.policy, tensordict)  # [*R, *M, N_h]
+        else:
+            score = self.policy.holder_log_prob_sum(tensordict)
         valid = tensordict.get(keys.valid, None)
         weight = self.scale * r_hat
         if valid is not None:
@@ -270,6 +283,44 @@ class NetPGLoss(LossModule):
             },
             batch_size=[],
         )
+
+
+def _holder_log_prob_sum(policy: torch.nn.Module, td: TensorDictBase) -> torch.Tensor:
+    """``policy.holder_log_prob_sum(td)``, in closed form for a coupled categorical head.
+
+    For a :class:`~netpg_torchrl.modules.CoupledPolicy` whose head is exactly a coupled
+    :class:`~netpg_torchrl.modules.CoupledCategoricalHead` (neither class's method
+    overridden), autograd through every holder's view (``[*B, N_h, N_n, K]`` logits whose
+    mellowmax is an ``N x N`` log-sum-exp per holder, ``O(N^3 K)`` per sample, forward and
+    backward) is replaced by :func:`~netpg_torchrl.functional.score.coupled_holder_score`:
+    the value and its derivative in the holders' own features ``x^i_i`` without autograd
+    (``O(N^2 K)``), chained through ``x^i_i = f_{theta_i}(obs_i)`` by one backward pass of
+    the features alone. Returned as ``value + sum_k g (x^i_i - stopgrad(x^i_i))``: the same
+    value (plus exact zeros) and the gradient ``sum_k g_i(k) d x^i_i(k) / d theta_i``, equal
+    to autograd's up to float rounding (``tests/test_finite_mpg_fast.py``; 8-agent tabular
+    game, 4 runs x 4096 samples: ``benchmarks/results/finite_mpg/fast_loss.py``). Every
+    other policy: its own ``holder_log_prob_sum``.
+    """
+    from netpg_torchrl.modules.beliefs import true_parameters
+    from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead
+    from netpg_torchrl.modules.policy import CoupledPolicy
+
+    head = getattr(policy, "head", None)
+    if not (
+        type(policy) is CoupledPolicy
+        and type(head) is CoupledCategoricalHead
+        and head.coupled
+        and torch.is_grad_enabled()
+    ):
+        return policy.holder_log_prob_sum(td)
+    obs = policy._observation(td)
+    action = td.get(policy.action_key)
+    nr = len(head.replication_shape)
+    with torch.no_grad():
+        x = head.features(head.copies, obs, nr)  # [*R, *L, N_h, N_o, K]
+    value, g = coupled_holder_score(x, action)
+    own = head.features(true_parameters(head.copies), obs, nr)  # [*R, *L, N, K]: x^i_i
+    return value + (g * (own - own.detach())).sum(-1)
 
 
 def _get(td: TensorDictBase, key: NestedKey) -> torch.Tensor:
