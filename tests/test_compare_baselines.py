@@ -372,11 +372,13 @@ def test_dropin_labels_name_the_stabilisers_and_keep_the_committed_ones():
     from netpg_torchrl.runs.comparison.trials import dropin_label
 
     kw = dict(collector="queue", samples_per_run=16, lanes_per_run=4, step_rule="normalized",
-              alpha0=4.0, beta=0.6, max_grad_norm=3.0, baseline_warmup=4)  # fmt: skip
+              alpha0=4.0, beta=0.6, max_grad_norm=3.0, step_scale_eps=0.3,
+              baseline_warmup=4)  # fmt: skip
     label = dropin_label("netpg_x", kw, 5)
-    assert "normalized a0=4.0, beta=0.6, clip 3.0, warm-up 4" in label
-    plain = dropin_label("netpg_x", dict(kw, beta=0.5, max_grad_norm=None, baseline_warmup=1), 5)
-    assert "beta" not in plain and "clip" not in plain and "warm-up" not in plain
+    assert "normalized a0=4.0, beta=0.6, clip 3.0, s_t floor 0.3, warm-up 4" in label
+    defaults = dict(beta=0.5, max_grad_norm=None, step_scale_eps=1e-8, baseline_warmup=1)
+    plain = dropin_label("netpg_x", dict(kw, **defaults), 5)
+    assert not any(w in plain for w in ("beta", "clip", "floor", "warm-up"))
     committed = json.loads((ROOT / "benchmarks/results/baselines/results.json").read_text())
     variants = ComparisonSettings().dropin
     checked = 0

@@ -106,7 +106,8 @@ def dropin_kwargs(settings: ComparisonSettings, algorithm: str, env: str) -> dic
 
 def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
     """The legend of a drop-in variant: its collector, ``M``, lanes, step rule and ``alpha0``
-    (and ``beta``, ``max_grad_norm`` and ``baseline_warmup`` where not the builder's defaults)."""
+    (and ``beta``, ``max_grad_norm``, ``step_scale_eps`` and ``baseline_warmup`` where not
+    the builder's defaults)."""
     if "label" in kw:
         return str(kw["label"])
     collector = kw.get("collector", "sync")
@@ -123,6 +124,8 @@ def dropin_label(algorithm: str, kw: dict, n_replications: int) -> str:
         parts.append(f"beta={kw['beta']}")
     if kw.get("max_grad_norm") is not None:
         parts.append(f"clip {kw['max_grad_norm']}")
+    if kw.get("step_scale_eps", 1e-8) != 1e-8:
+        parts.append(f"s_t floor {kw['step_scale_eps']}")
     if kw.get("baseline_warmup", 1) != 1:
         parts.append(f"warm-up {kw['baseline_warmup']}")
     cells = (kw.get("policy_kwargs") or {}).get("num_cells")
