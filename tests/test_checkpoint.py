@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
 import signal
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _repo_scripts import load_script
 
 from netpg_torchrl.runs.checkpoint import (
     CHECKPOINT_NAME,
@@ -32,10 +32,7 @@ SMALL = {"n_replications": 2, "seed": 3}
 
 
 def _load_example():
-    spec = importlib.util.spec_from_file_location("newsvendor_netpg_example", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("examples/newsvendor_netpg.py", "newsvendor_netpg_example")
 
 
 def _steps(trainer, n):

@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import math
 import pickle
 import statistics
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from _repo_scripts import load_script
 
 from netpg_torchrl.runs.comparison import (
     ComparisonSettings,
@@ -39,13 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def cb():
-    spec = importlib.util.spec_from_file_location(
-        "compare_baselines", ROOT / "benchmarks" / "compare_baselines.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["compare_baselines"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/compare_baselines.py", register=True)
 
 
 def tiny_settings(**budget) -> ComparisonSettings:

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from _repo_scripts import load_script
 
 from netpg_torchrl.runs.logging import read_wandb_offline_run
 from netpg_torchrl.trainers import METRICS
@@ -19,10 +19,7 @@ EXAMPLE = REPO / "examples" / "newsvendor_netpg.py"
 
 
 def _load_example():
-    spec = importlib.util.spec_from_file_location("newsvendor_netpg_example", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("examples/newsvendor_netpg.py", "newsvendor_netpg_example")
 
 
 def test_help_lists_the_options(capsys):

@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import torch
+from _repo_scripts import load_script
 
 from netpg_torchrl.transforms.belief_error import belief_error
-
-PATH = Path(__file__).resolve().parents[1] / "examples" / "finite_mpg_netpg.py"
 
 
 @pytest.fixture(scope="module")
 def ex():
-    spec = importlib.util.spec_from_file_location("finite_mpg_netpg", PATH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("examples/finite_mpg_netpg.py")
 
 
 def _args(ex, *flags):

@@ -10,12 +10,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import torch
+from _repo_scripts import load_script
 from torchrl.envs.utils import check_env_specs
 
 from netpg_torchrl.envs.finite_game import FiniteMarkovPotentialGame
@@ -26,15 +25,10 @@ from netpg_torchrl.modules.from_specs import make_coupled_policy
 from netpg_torchrl.objectives import netpg as netpg_module
 from netpg_torchrl.objectives.netpg import NetPGLoss
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "finite_mpg_netpg.py"
-
 
 @pytest.fixture(scope="module")
 def ex():
-    spec = importlib.util.spec_from_file_location("finite_mpg_netpg_fast", EXAMPLE)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("examples/finite_mpg_netpg.py", "finite_mpg_netpg_fast")
 
 
 # ------------------------------------------------------------------ logsumexp_others

@@ -6,6 +6,7 @@ import itertools
 
 import pytest
 import torch
+from _repo_scripts import load_script
 from tensordict import TensorDict
 
 from netpg_torchrl.envs import FiniteMarkovPotentialGame
@@ -209,13 +210,8 @@ def test_tabular_true_view_equals_played_with_exact_beliefs():
 
 
 def test_example_runs_and_reports_gaps(tmp_path, capsys):
-    import importlib.util
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "examples" / "finite_mpg_netpg.py"
-    spec = importlib.util.spec_from_file_location("finite_mpg_netpg", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("examples/finite_mpg_netpg.py")
     out = mod.main(
         ["--n-agents", "3", "--n-states", "2", "--n-actions", "2", "--replications", "2",
          "--samples-per-run", "4", "--warmup-samples", "16", "--iterations", "4",
