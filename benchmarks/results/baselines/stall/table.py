@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import gzip
-import json
 import sys
 from pathlib import Path
 
+from analyze import load  # this folder (sys.path[0] when run as a script)
+
 THRESHOLD = -0.204  # results.md: optimum - 0.01 (optimum - random)
-
-
-def load(path: Path) -> dict:
-    """A ``diagnose.py`` record (``.json.gz``, or plain ``.json``)."""
-    if path.suffix == ".gz":
-        with gzip.open(path, "rt") as f:
-            return json.load(f)
-    return json.loads(path.read_text())
 
 
 def main():
