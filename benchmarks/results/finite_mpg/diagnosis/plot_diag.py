@@ -11,7 +11,7 @@ out = sys.argv[2]
 rows = d["rows"]
 R = len(rows[0]["cos"])
 it = [r["it"] for r in rows]
-fig, ax = plt.subplots(1, 4, figsize=(19, 4.4))
+fig, ax = plt.subplots(1, 4, figsize=(19, 5.0))
 cols = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 for k in range(R):
     c = cols[k]
@@ -49,13 +49,13 @@ ax[0].set_yscale("log")
 ax[1].set_yscale("log")
 ax[3].set_yscale("log")
 ax[3].axhline(5, color="gray", ls="--", lw=0.8, label="5% target")
-ax[0].legend(fontsize=6, ncol=2)
+ax[0].legend(fontsize=6, ncol=2, loc="upper center", bbox_to_anchor=(0.5, -0.16))
 ax[1].legend(fontsize=7)
 ax[2].legend(fontsize=7)
 ax[3].legend(fontsize=7)
 s = d["settings"]
 fig.suptitle(
-    f"Coupled drop-in NetPG on the 8x2x4 MPG, example defaults (alpha0={s['alpha0']}, beta={s['beta']}, {s['step_rule']}, M_1={s['warmup_samples']}, M={s['samples_per_run']}), R={s['replications']} runs",
+    f"Coupled drop-in NetPG on the 8x2x4 MPG, the former example defaults (sync collector, alpha0={s['alpha0']}, beta={s['beta']}, {s['step_rule']}, M_1={s['warmup_samples']}, M={s['samples_per_run']}), R={s['replications']} runs",
     fontsize=10,
 )
 fig.tight_layout()
