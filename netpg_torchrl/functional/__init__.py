@@ -7,6 +7,8 @@ benchmarks' synchronous reference all import from here, so no equation is writte
 * :mod:`~netpg_torchrl.functional.policy` -- eq. ``eq_policy``: mellowmax and the coupled
   logits, with the floored exp helpers that keep torch's CPU ``exp`` on its fast path;
 * :mod:`~netpg_torchrl.functional.score` -- the closed-form score of the paper's policy;
+* :mod:`~netpg_torchrl.functional.sampling` -- drawing from the paper's policy with
+  pre-shifted tables (the fused engine and :class:`~netpg_torchrl.modules.TableSampledHead`);
 * :mod:`~netpg_torchrl.functional.returns` -- ``hat R_i`` (eqs. ``eq_r_info``-``eq_r_end_2``)
   and the gradient's unbiased scale ``1/(1-gamma)``;
 * :mod:`~netpg_torchrl.functional.schedule` -- ``alpha_t = alpha_0 / t^beta`` (Assumption ``as_step``),
@@ -37,6 +39,12 @@ from netpg_torchrl.functional.policy import (
     own_mellowmax_others,
 )
 from netpg_torchrl.functional.returns import ESTIMATORS, estimate_return, gradient_scale
+from netpg_torchrl.functional.sampling import (
+    FAST_SPAN,
+    SamplingTables,
+    sample_actions,
+    sampling_tables,
+)
 from netpg_torchrl.functional.schedule import (
     STEP_RULES,
     check_beta,
@@ -71,6 +79,8 @@ __all__ = [
     "step_size",
     "ESTIMATORS",
     "EXP_FLOOR",
+    "FAST_SPAN",
+    "SamplingTables",
     "estimate_return",
     "floored_logsumexp",
     "floored_softmax",
@@ -80,4 +90,6 @@ __all__ = [
     "others_index",
     "paper_features_bl",
     "paper_score_bl",
+    "sample_actions",
+    "sampling_tables",
 ]

@@ -31,7 +31,7 @@ game is :class:`~netpg_torchrl.envs.newsvendor_math.NewsvendorParams` and
 :func:`~netpg_torchrl.envs.newsvendor_math.newsvendor_step`.
 
 **Per step**: batch-last layout (``[..., slots]``), pre-shifted sampling tables per
-run (:func:`~netpg_torchrl.fused.kernels.sampling_tables`; refreshed only
+run (:func:`~netpg_torchrl.functional.sampling.sampling_tables`; refreshed only
 when a run's parameters change), no ``-inf`` masks and no exponent outside torch's
 fast ``exp`` range, only the acting view ``z^i_i`` (``N^2 K`` work per slot; every
 holder's view of every agent is computed once per iteration, for the score).

@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 import torch
 
+from netpg_torchrl.functional.sampling import SamplingTables
+
 __all__ = ["RunState", "SamplingTables", "SlotState"]
 
 
@@ -69,31 +71,6 @@ class SlotState(NamedTuple):
             r_t1=f(P),
             s_next=f(N, P),
         )
-
-
-class SamplingTables(NamedTuple):
-    """Pre-shifted tables for sampling eq. ``eq_policy``, batch-last ``[..., *B]``.
-
-    Built by :func:`~netpg_torchrl.fused.kernels.sampling_tables` per run and copied
-    into a slot when the slot takes one of the run's jobs.
-    """
-
-    a_own: torch.Tensor
-    """``[N, K, *B]``: shifted offsets of each holder's own logits."""
-    b_own: torch.Tensor
-    """``[N, K, *B]``: slopes of each holder's own logits."""
-    a_oth: torch.Tensor | None
-    """``[N, N-1, K, *B]``: shifted offsets of the others' logits (zero for independent
-    runs; ``None`` when no slot holds a coupled run)."""
-    b_oth: torch.Tensor | None
-    """``[N, N-1, K, *B]``: slopes of the others' logits (as ``a_oth``)."""
-    span: torch.Tensor
-    """``[*B]``: ``max |b| s_max`` over the slopes the policy uses (0 for a free slot)."""
-
-    @classmethod
-    def zeros_like(cls, tables: SamplingTables, n: int) -> SamplingTables:
-        """Tables of the same dtypes, devices and leading shapes with a last dim of ``n``, all zeros."""
-        return cls(*(torch.zeros(*t.shape[:-1], n, dtype=t.dtype, device=t.device) for t in tables))
 
 
 class RunState(NamedTuple):
