@@ -14,9 +14,11 @@ from netpg_torchrl.modules.coupled_gaussian import CoupledGaussianHead
 from netpg_torchrl.modules.features import InventoryLinearFeatures, MLPFeatures, stack_module_params
 from netpg_torchrl.modules.from_specs import find_agent_group, make_coupled_policy
 from netpg_torchrl.modules.policy import POLICY_VIEWS, CoupledPolicy, PolicyView
+from netpg_torchrl.modules.table_sampling import SAMPLERS, TableSampledHead
 
 __all__ = [
     "POLICY_VIEWS",
+    "SAMPLERS",
     "BeliefInit",
     "CoupledCategoricalHead",
     "CoupledGaussianHead",
@@ -24,6 +26,7 @@ __all__ = [
     "InventoryLinearFeatures",
     "MLPFeatures",
     "PolicyView",
+    "TableSampledHead",
     "diagonal_mask",
     "find_agent_group",
     "grad_to_diagonal",

@@ -209,6 +209,8 @@ class NetPGConfig:
     """env lanes per run of collector='queue' (1 keeps every lane busy)."""
     ready_fraction: float = 0.25
     """collector='queue': a collect returns once this share of the runs in progress is ready."""
+    sampler: Literal["softmax", "tables"] = "softmax"
+    """backend 'torchrl': how actions are drawn: 'softmax' (torch.softmax's inverse CDF) or 'tables' (the same policy from the fused engine's cached pre-shifted tables: other draws, less CPU). The fused engine always samples from tables."""
 
     def __post_init__(self) -> None:
         self.n_agents = _check_int("n_agents", self.n_agents, 2)
@@ -239,6 +241,7 @@ class NetPGConfig:
                 setattr(self, name, float(getattr(game, name)))
         self.unbiased_scale = _check_bool("unbiased_scale", self.unbiased_scale)
         _check_choice("collector", self.collector, ("sync", "queue"))
+        _check_choice("sampler", self.sampler, ("softmax", "tables"))
         self.lanes_per_run = _check_int("lanes_per_run", self.lanes_per_run, 1)
         self.ready_fraction = _check_real("ready_fraction", self.ready_fraction)
         if not 0 < self.ready_fraction <= 1:

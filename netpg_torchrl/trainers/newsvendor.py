@@ -19,6 +19,7 @@ from netpg_torchrl.modules.beliefs import BeliefInit, make_belief_copies, paper_
 from netpg_torchrl.modules.coupled_categorical import CoupledCategoricalHead
 from netpg_torchrl.modules.features import InventoryLinearFeatures
 from netpg_torchrl.modules.policy import CoupledPolicy
+from netpg_torchrl.modules.table_sampling import SAMPLERS, TableSampledHead
 from netpg_torchrl.objectives.netpg import NetPGLoss
 from netpg_torchrl.trainers.netpg import NetPGTrainer
 from netpg_torchrl.transforms.consensus import ConsensusTransform
@@ -108,6 +109,7 @@ def make_newsvendor_netpg(
     collector: CollectorKind = "sync",
     lanes_per_run: int = 1,
     ready_fraction: float = 0.25,
+    sampler: Literal["softmax", "tables"] = "softmax",
 ) -> NetPGTrainer:
     """The TorchRL pipeline for one configuration, ``n_replications`` runs as a batch dim.
 
@@ -131,11 +133,22 @@ def make_newsvendor_netpg(
     its own pace (:class:`~netpg_torchrl.collectors.JobQueueCollector`, which returns
     once ``ready_fraction`` of the runs in progress are ready): the same algorithm,
     other random draws.
+
+    ``sampler="softmax"`` (default) draws each action by the inverse CDF of
+    ``torch.softmax`` (:class:`~netpg_torchrl.modules.CoupledCategoricalHead`);
+    ``"tables"`` draws from the same policy with the fused engine's pre-shifted tables,
+    rebuilt only when the copies change (:class:`~netpg_torchrl.modules.TableSampledHead`):
+    the same estimator in distribution, other draws, less CPU per step.
     """
     if collector not in COLLECTORS:
         raise ValueError(
             f"collector={collector!r} must be one of {list(COLLECTORS)}: 'sync' (one batch of "
             "every run per iteration) or 'queue' (a job queue, each run at its own pace)."
+        )
+    if sampler not in SAMPLERS:
+        raise ValueError(
+            f"sampler={sampler!r} must be one of {list(SAMPLERS)}: 'softmax' (torch.softmax's "
+            "inverse CDF) or 'tables' (the same policy from cached pre-shifted tables)."
         )
     if policy not in ("coupled", "independent"):
         raise ValueError(f"policy={policy!r} must be 'coupled' or 'independent'.")
@@ -161,7 +174,10 @@ def make_newsvendor_netpg(
     )
     if device.type != "cpu":
         copies = copies.to(device)
-    head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
+    if sampler == "tables":
+        head = TableSampledHead(copies, s_max=game.max_inventory, coupled=coupled)
+    else:
+        head = CoupledCategoricalHead(copies, features=InventoryLinearFeatures(), coupled=coupled)
     actor = CoupledPolicy(head, observation_key=("agents", "inventory"), generator=g["actions"])
     queue = collector == "queue"
     lanes = check_int("lanes_per_run", lanes_per_run) if queue else lanes_for(estimator)
