@@ -19,7 +19,9 @@ hits every contender alike. It prints, with medians over blocks:
 2. **CPU per used env step** of NetPG against IPPO's CPU per frame (VMAS balance, the
    PettingZoo newsvendor), and per computed step;
 3. **run-iterations per CPU second** of the newsvendor TorchRL pipeline (R=100, N=5,
-   advantage; both collectors) against the synchronous reference loop.
+   advantage; both collectors, and the queue with ``sampler="tables"``: the same policy
+   drawn from cached pre-shifted tables, other draws) against the synchronous reference
+   loop.
 
 NetPG on the drop-in envs: 4 runs x 32 samples per iteration on both collectors (the
 queue with ``S`` lanes per run, ``S = 8`` the builder's default ``M // 4``); IPPO with
@@ -103,12 +105,13 @@ def build(env: str, collector: str, lanes_per_run: int | None = None):
         )
 
 
-def newsvendor(collector: str):
+def newsvendor(collector: str, sampler: str = "softmax"):
     from netpg_torchrl.trainers.newsvendor import make_newsvendor_netpg
 
     return make_newsvendor_netpg(
-        n_replications=100, n_agents=5, estimator="advantage", alpha0=0.1, collector=collector
-    )
+        n_replications=100, n_agents=5, estimator="advantage", alpha0=0.1, collector=collector,
+        sampler=sampler,
+    )  # fmt: skip
 
 
 class Contender:
@@ -241,15 +244,16 @@ def pipeline_race(warm: int, blocks: int) -> dict:
             "sync_reference": SyncReferenceContender(100),
             "pipeline_sync": Contender("sync", newsvendor("sync"), 100),
             "pipeline_queue": Contender("queue", newsvendor("queue"), 100),
+            "pipeline_queue_tables": Contender("tables", newsvendor("queue", "tables"), 100),
         },
         warm,
         blocks,
     )
     ref = res["sync_reference"]["cpu_ms_per_run_iteration"]
-    for k in ("pipeline_sync", "pipeline_queue"):
+    for k in ("pipeline_sync", "pipeline_queue", "pipeline_queue_tables"):
         res[k]["speed_vs_sync_reference"] = ref / res[k]["cpu_ms_per_run_iteration"]
         print(
-            f"  {k:15s} {res[k]['cpu_ms_per_run_iteration']:.3f} ms/run-it "
+            f"  {k:21s} {res[k]['cpu_ms_per_run_iteration']:.3f} ms/run-it "
             f"({res[k]['speed_vs_sync_reference']:.2f}x the reference's {ref:.3f}), "
             f"utilisation {res[k]['utilisation']:.1%}"
         )
