@@ -10,7 +10,9 @@ interleaved blocks of 100 run-iterations in one process, one torch thread, as in
 run):
 
 * ``sync_reference``: the plain synchronous reference loop (``benchmarks/sync_reference.py``);
-* ``queue``: the TorchRL pipeline as the library runs it;
+* ``queue``: the TorchRL pipeline as the library runs it (``sampler="softmax"``);
+* ``queue_tables``: the same with ``sampler="tables"`` (the policy drawn from cached
+  pre-shifted tables, :class:`~netpg_torchrl.modules.TableSampledHead`);
 * ``queue_free_acting``: the same pipeline with the collector's ``_act`` replaced by one
   ``torch.randint`` of the joint action. **This is not the algorithm** (the actions no
   longer follow the policy): it bounds what any faster acting could give, since the env,
@@ -61,6 +63,7 @@ def main(argv=None) -> dict:
         {
             "sync_reference": SyncReferenceContender(100),
             "queue": Contender("queue", newsvendor("queue"), 100),
+            "queue_tables": Contender("tables", newsvendor("queue", "tables"), 100),
             "queue_free_acting": Contender("free", free, 100),
         },
         warm=2,
@@ -73,8 +76,11 @@ def main(argv=None) -> dict:
               f"{r['speed_vs_sync_reference']:.2f}x the sync reference")  # fmt: skip
     q, f = res["queue"], res["queue_free_acting"]
     share = 1 - f["cpu_ms_per_run_iteration"] / q["cpu_ms_per_run_iteration"]
-    print(f"acting's share of the queue pipeline's CPU: {share:.0%}")
-    result.update(res, acting_share=share, blocks=args.blocks)
+    share_t = 1 - f["cpu_ms_per_run_iteration"] / res["queue_tables"]["cpu_ms_per_run_iteration"]
+    print(
+        f"acting's share of the queue pipeline's CPU: {share:.0%} (softmax), {share_t:.0%} (tables)"
+    )
+    result.update(res, acting_share=share, acting_share_tables=share_t, blocks=args.blocks)
     write_json(args.out, result)
     return result
 
