@@ -98,7 +98,7 @@ def test_quick_run_writes_every_output(cb, tmp_path):
     assert {"ippo", "mappo"} <= set(bal["algorithms"])
     assert bal["errors"] == [] and {"netpg_queue", "netpg_m32"} <= set(bal["algorithms"])
     assert bal["algorithms"]["netpg_queue"]["settings"]["collector"] == "queue"
-    assert {"netpg", "netpg_m32", "netpg_queue", "netpg_queue_m64"} == set(
+    assert {"netpg", "netpg_m32", "netpg_queue", "netpg_queue_m64", "netpg_indep_q_d32"} == set(
         bal["targets"]["algorithms"]
     )
     # NetPG on VMAS: either it ran, or a TODO says why it did not

@@ -96,6 +96,27 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
     -0.78 [-1.09, -0.46]); both on the equal-total CPU cap with a reading at 25 CPU s.
     ``netpg_queue_m64``: the queue at ``M = 64`` on the same 16 lanes per run (added after
     the queue's longest-first scheduling; not piloted), same step.
+    ``netpg_indep_q_d32`` (balance pilots, ``benchmarks/results/baselines/balance_pilots/``):
+    independent heads (``coupled=False``: no beliefs, no consensus, the paper's "Ind" run
+    with NetPG's estimator), the ``q`` estimator with ``t1_draws = 32`` first horizons per
+    main trajectory (synchronous, ``M = 32`` trajectories per run), normalised step
+    ``alpha0 = 0.2``. Why not coupled: eq. ``eq_policy`` applied to a Gaussian mean,
+    ``mu_n = x_n - mellowmax_{j != n} x_j``, gives ``sum_n mu_n <= 0`` at every state (the
+    mellowmax is at least the mean), so the coupled head cannot make every agent push the
+    package up, the move that carries balance (``policy_values.json``: every agent at
+    ``tanh(N(1, 0.5^2))`` upwards is worth +2.6, above IPPO); the coupled head with the
+    same estimator and step lost 0.76 to random in the pilot. Why ``D = 32``: at the
+    initial policy one trajectory's estimate has 0.058x the variance of ``D = 1``
+    (``snr_draws.json`` vs ``snr.json``, 512 estimates each), and ``D = 16`` / ``32`` were
+    the only options whose two half-sample means agreed in direction (cosine +0.44 to
+    +0.61). Piloted on the comparison's streams (engine seed 0) among 9 independent-head
+    settings, then on 9 fresh sets of 5 runs (engine seeds 1-9): gain over random at 25
+    CPU s +1.36 [+1.06, +1.65] over those 45 runs (the bar is +1.26; 4 of the 9 sets
+    below it), +1.72 [+1.43, +2.02] at 100k env steps (35-42 CPU s for 5 runs). The estimate is unbiased for the gradient of the episodic value (no
+    beliefs, so no belief error; VMAS reports its 100-step limit as termination, the
+    windows stop there, and a ``T1`` past the end adds a zero); the normalised step
+    divides it by a scale from earlier iterations only, and Theorems ``thm_as_con`` /
+    ``thm_rate`` are proved for the plain step.
 
     Every variant passes ``collector``, ``samples_per_run`` and, with the queue,
     ``lanes_per_run`` (:data:`PINNED_KEYS`): the builder's defaults may change.
@@ -166,6 +187,12 @@ def default_dropin() -> dict[str, dict[str, dict[str, Any]]]:
             "netpg_queue_m64": dict(
                 collector="queue", samples_per_run=64, lanes_per_run=16, step_rule="normalized",
                 alpha0=0.05, cpu_cap_per_run=True,
+            ),
+            "netpg_indep_q_d32": dict(
+                collector="sync", samples_per_run=32, coupled=False, estimator="q",
+                t1_draws=32, step_rule="normalized", alpha0=0.2, cpu_cap_per_run=True,
+                label="NetPG drop-in, independent heads (coupled=False, the paper's Ind) "
+                "[netpg_indep_q_d32: sync, M=32, D=32, q, normalized a0=0.2, CPU cap x5]",
             ),
         },
     }  # fmt: skip
