@@ -199,7 +199,8 @@ def plot_env(name: str, env: dict, path: Path):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    ncol = min(len(labels), 3)
+    # three columns fit the figure's width only for labels up to ~70 characters
+    ncol = min(len(labels), 3 if max(map(len, labels), default=0) <= 70 else 2)
     fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize=8)
     fig.savefig(path, dpi=120)
     return fig
