@@ -12,6 +12,14 @@ the paper's ``1/(N-1)`` normalisation), and its standard deviation is
 with its own view ``(mu^i_i, sigma^i_i)``. The independent variant uses
 ``mu_i = x_i`` with ``theta_i`` only.
 
+**What the coupling cannot express.** A mellowmax is at least the mean, so under every
+view ``sum_n mu^h_n(m) <= 0`` at every state: in each action dimension at least one
+agent's mean is ``<= 0``: no joint policy in which every agent's mean is positive in
+the same dimension is in the class (``tests/test_balance_variants.py``). That suits games where agents
+should do different things (the newsvendor's supply phases); on a coordination task
+such as VMAS balance, where every agent pushing up is what pays, use
+``coupled=False`` (``benchmarks/results/baselines/balance_pilots/results.md``).
+
 Bounded actions (``low``/``high`` given) are squashed:
 ``a = c + s * tanh(u)``, ``u ~ N(mu, sigma^2)``, ``c = (high + low) / 2``,
 ``s = (high - low) / 2``, with the change-of-variables correction
