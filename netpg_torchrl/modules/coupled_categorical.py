@@ -65,9 +65,53 @@ class CoupledCategoricalHead(nn.Module):
     def replication_shape(self) -> torch.Size:
         return self.copies.batch_size[:-2]
 
+    #: compute the acting logits once per state and gather them per lane where the feature
+    #: map allows it (see :meth:`acting_logits`); ``False``: always per lane
+    per_state_acting: bool = True
+
     def acting_logits(self, obs: torch.Tensor) -> torch.Tensor:
-        """``z^i_i``: agent ``i``'s logits under its own copies, ``[*R, *L, N, K]``."""
+        """``z^i_i``: agent ``i``'s logits under its own copies, ``[*R, *L, N, K]``.
+
+        **Per-state path.** With gradients off (the collectors act under
+        ``torch.no_grad()``), :attr:`per_state_acting` set, and a feature map whose
+        ``state_basis`` finds fewer distinct states than lanes
+        (:meth:`MLPFeatures.state_basis`: a tabular head on one-hot states that all
+        agents share), the logits are computed for each of the ``d`` states,
+        ``[*R, d, N, K]``, and gathered by each lane's state: ``d`` instead of ``L``
+        evaluations of eq. ``eq_policy``. The features per state are bit-identical to
+        the per-lane ones (see ``state_basis``); the coupling reduces each lane over its
+        own agent dim, and torch does not promise that a lane's rounding is independent of
+        the batch it sits in, so equality is measured, not guaranteed: ``torch.equal`` to
+        the per-lane path in every case tried (CPU, float32; 1000 random shapes at 1 and 2
+        threads, ``benchmarks/results/finite_mpg/large_queue_plateau/bitcheck_gather.py``;
+        ``tests/test_tabular_acting.py``, including seeded trainer steps with the same
+        actions and generator state). Set :attr:`per_state_acting` to ``False`` to
+        evaluate every lane. With gradients on, every lane is evaluated (a gather's
+        backward would sum the lanes' gradients in another order).
+        """
         nr = len(self.replication_shape)
+        basis = self._state_basis(obs, nr)
+        if basis is None:
+            return self._lane_acting_logits(obs, nr)
+        states, state = basis
+        z = self._lane_acting_logits(states, nr)  # [*R, d, N, K]
+        n, k = z.shape[-2:]
+        index = state.reshape(*state.shape[:nr], -1, 1, 1).expand(*z.shape[:nr], -1, n, k)
+        return z.gather(nr, index).reshape(*state.shape, n, k)
+
+    def _state_basis(self, obs: torch.Tensor, nr: int):
+        """``features.state_basis(obs)`` where the per-state path applies, else ``None``."""
+        find = getattr(self.features, "state_basis", None)
+        if find is None or not self.per_state_acting or torch.is_grad_enabled():
+            return None
+        if obs.shape[:nr] != self.replication_shape or obs.ndim < nr + 2:
+            return None  # the per-lane path raises the shape error
+        if obs.shape[-2] != self.n_agents:
+            return None
+        return find(obs, nr)
+
+    def _lane_acting_logits(self, obs: torch.Tensor, nr: int) -> torch.Tensor:
+        """:meth:`acting_logits` evaluated on every lane of ``obs``."""
         if not self.coupled:
             return self.features(true_parameters(self.copies), obs, nr)
         x = self.features(self.copies, obs, nr)  # [*R, *L, N_h, N_o, K]

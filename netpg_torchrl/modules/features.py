@@ -96,6 +96,42 @@ class MLPFeatures(nn.Module):
         out = out.movedim(tuple(range(1, 1 + agent_dims)), tuple(range(-1 - agent_dims, -1)))
         return out.reshape(*rep, *lanes, *params.batch_size[n_rep_dims:], out.shape[-1])
 
+    def state_basis(
+        self, obs: torch.Tensor, n_rep_dims: int
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(basis, state)`` when ``obs`` holds fewer distinct states than lanes, else ``None``.
+
+        Given only for a tabular head (the template is ``nn.Sequential(nn.Linear)``:
+        features linear in the observation, e.g. the drop-in builder's
+        ``policy_kwargs={"num_cells": []}``), and only when every lane's observation rows
+        are one and the same one-hot row for all ``N`` agents (a shared state, as in
+        :class:`~netpg_torchrl.envs.random_mpg.RandomMarkovPotentialGame`) and there are
+        more lanes than the ``d`` states. ``basis`` is ``[*R, d, N, d]``: lane ``s`` holds
+        the one-hot row of state ``s`` for every agent; ``state`` is ``[*R, *L]``, each
+        lane's state (an index along the basis' lane dim).
+
+        The features of ``basis`` lane ``s`` equal those of every lane of ``obs`` in state
+        ``s`` bit for bit: ``W x + b`` with a one-hot ``x`` is a weight column plus products
+        that are exactly zero (``w * 0``), whatever the summation order, then the same
+        bias add. (A non-finite weight gives the same ``NaN`` in both.) Costs one pass over
+        ``obs``; ``None`` costs the same, and the caller then evaluates every lane.
+        """
+        layers = self._layers
+        if layers is None or len(layers) != 1 or layers[0][0] is None:
+            return None
+        if obs.ndim < n_rep_dims + 3 or not obs.is_floating_point():
+            return None  # no lane dim: nothing to share
+        rep, (n, d) = obs.shape[:n_rep_dims], obs.shape[-2:]
+        if obs.shape[n_rep_dims:-2].numel() <= d:
+            return None
+        state = obs[..., 0, :].argmax(-1)  # [*R, *L]: agent 0's row decides ...
+        eye = torch.eye(d, dtype=obs.dtype, device=obs.device)
+        # ... and every row of every agent must be exactly that one-hot row
+        if not torch.equal(eye[state].unsqueeze(-2).expand(obs.shape), obs):
+            return None
+        basis = eye.view(*([1] * n_rep_dims), d, 1, d).expand(*rep, d, n, d)
+        return basis, state
+
     def _forward_sequential(self, flat, obs, rep, lanes, agents) -> torch.Tensor:
         """The template's layers on every copy at once: ``x W^T + b`` as one batched matmul
         per ``nn.Linear`` (weights ``[r, *A, out, in]``), the other layers elementwise.
