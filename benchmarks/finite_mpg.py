@@ -8,7 +8,9 @@ iteration on the complete graph for coupled policies) on
 
 * the main game, ``N=8, S=2, K=4`` (``--main-time`` CPU seconds per kind), and
 * larger games (``--games``, ``--large-time`` CPU seconds per game and kind, with
-  ``--large-extra`` flags for the example),
+  ``--large-extra`` flags for the example in those games only; default none: the same
+  schedule as the main game, ``M_1 = 16384`` held 12 iterations, which costs 11-16 CPU s
+  per coupled iteration and at most 1.6 GB per process on ``8x4x4`` and ``12x2x3``),
 
 prints the gap as it goes, and writes to ``--out`` (default ``benchmarks/results/finite_mpg/``):
 
@@ -17,19 +19,27 @@ prints the gap as it goes, and writes to ``--out`` (default ``benchmarks/results
   uniform policy's gap of the true-parameter and of the played policies);
 * ``summary.json``: settings, uniform gaps, final gaps, when every run reached the
   target (CPU and wall seconds), load averages before and after each run;
-* ``nash_gap.png``: the gap against iterations and env steps for the main game, and
-  against CPU seconds for every game (mean over runs, band: min to max over runs).
+* ``nash_gap.png``: the gap against iterations, env steps per run and CPU seconds for
+  every game and kind (mean over runs, band: min to max over runs; ``--merge`` redraws
+  it from earlier folders).
 
     python benchmarks/finite_mpg.py                                   # full: 600 CPU s per kind + larger games
     python benchmarks/finite_mpg.py --games --out benchmarks/results/finite_mpg/queue_plateau
                                                                       # the committed queue_plateau/ results
+    python benchmarks/finite_mpg.py --main-time 0 --large-time 600 --jobs 2 \
+        --out benchmarks/results/finite_mpg/large_queue_plateau --extra --eval-every 10
+                                                                      # the committed larger games
     python benchmarks/finite_mpg.py --main-time 60 --large-time 20 --games 4x2x2   # smoke
 
 Why coupled runs stayed above the target with the former defaults (the estimator's SNR
 per iteration, the largest logit, and the non-Nash stationary point three of four runs
 converged to) is measured in ``benchmarks/results/finite_mpg/diagnosis/`` (``results.md``
 there, with its scripts); what changed since, in ``benchmarks/results/finite_mpg/queue_plateau/``.
-The ``--large-extra`` default was chosen for the former defaults and not re-measured.
+The former ``--large-extra`` default, ``--warmup-samples 4096``, was chosen for the
+synchronous collector (18 CPU s per coupled iteration at ``M = 4096``); with the
+example's floor ``M = 4096`` it would now drop the 16384-sample plateau, the setting
+that kept 8x2x4's coupled runs out of the non-Nash basin
+(``benchmarks/results/finite_mpg/large_queue_plateau/results.md``).
 
 The time limits are CPU seconds of the process that trains (``time.process_time``),
 so that a shared machine's load does not change how much training a run gets; wall
@@ -77,8 +87,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--jobs", type=int, default=1, help="runs at once (processes of one thread each)"
     )
     p.add_argument(
-        "--large-extra", default="--warmup-samples 4096",
-        help="flags for the example in the larger games (one string)",
+        "--large-extra", default="",
+        help="flags for the example in the larger games only (one string; default: none, the "
+        "example's defaults as in the main game)",
     )  # fmt: skip
     p.add_argument(
         "--merge", nargs="*", type=Path, default=None,
@@ -145,48 +156,66 @@ def write_csv(results: list[dict], path: Path) -> None:
                                 f"{row['env_steps_per_run']:.0f}", f"{g:.6g}", f"{gp:.6g}"])  # fmt: skip
 
 
-def plot(results: list[dict], path: Path, main_game: str) -> None:
+def plot(results: list[dict], path: Path) -> None:
+    """Gap against iterations, env steps per run and CPU seconds, every game and kind.
+
+    Line: mean over runs; band: min to max over runs (clipped to the axes' lower limit,
+    the log scale has no 0). One colour per game and kind (dashed: independent); the
+    legend sits below the panels, so it covers no data.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 4.6))
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     styles = {"coupled": "-", "independent": "--"}
-    for idx, res in enumerate(results):
+    curves = sorted({(r["game"], r["settings"]["kind"]) for r in results})
+    gaps_all = torch.cat([
+        torch.tensor([row["gap_rel"] for row in res["rows"]]).flatten() for res in results
+    ]) * 100  # fmt: skip
+    positive = gaps_all[gaps_all > 0]
+    y_lo = float(positive.min()) / 1.5 if positive.numel() else 0.1
+    y_hi = max(float(gaps_all.max()) * 1.5, 10.0)
+    handles = []
+    for res in results:
         kind, game = res["settings"]["kind"], res["game"]
         gaps = torch.tensor([row["gap_rel"] for row in res["rows"]]) * 100  # [T, R]
-        mean, lo, hi = gaps.mean(-1), gaps.amin(-1), gaps.amax(-1)
-        x_it = [row["iteration"] for row in res["rows"]]
-        x_steps = [row["env_steps_per_run"] for row in res["rows"]]
-        x_wall = [row["cpu_s"] for row in res["rows"]]
-        games = sorted({r["game"] for r in results})
-        color = colors[games.index(game) % len(colors)]
-        targets = [(axes[2], x_wall)]
-        if game == main_game:
-            targets = [(axes[0], x_it), (axes[1], x_steps), (axes[2], x_wall)]
-        for ax, x in targets:
-            ax.plot(x, mean, styles.get(kind, "-"), color=color, label=f"{game} {kind}")
+        mean, lo, hi = gaps.mean(-1), gaps.amin(-1).clamp_min(y_lo), gaps.amax(-1)
+        color = colors[curves.index((game, kind)) % len(colors)]
+        xs = (
+            [row["iteration"] for row in res["rows"]],
+            [row["env_steps_per_run"] for row in res["rows"]],
+            [row["cpu_s"] for row in res["rows"]],
+        )
+        for ax, x in zip(axes, xs):
+            (line,) = ax.plot(x, mean, styles.get(kind, "-"), color=color, lw=1.4)
             ax.fill_between(x, lo, hi, color=color, alpha=0.15, linewidth=0)
-        del idx
+        line.set_label(f"{game} {kind} ({len(gaps[0])} runs)")
+        handles.append(line)
     for ax, xlabel, title in (
-        (axes[0], "iteration", f"N x S x K = {main_game}: gap vs iterations"),
-        (axes[1], "env steps per run (all lanes)", f"{main_game}: gap vs env steps"),
-        (axes[2], "CPU seconds of the training process", "every game: gap vs CPU time"),
+        (axes[0], "iteration", "gap vs iterations"),
+        (axes[1], "env steps per run (all lanes)", "gap vs env steps"),
+        (axes[2], "CPU seconds of the training process", "gap vs CPU time"),
     ):
         ax.set_yscale("log")
-        ax.axhline(5, color="gray", lw=0.8, ls=":", label="5% target")
+        ax.set_ylim(y_lo, y_hi)
+        ax.set_xlim(left=0)
+        target = ax.axhline(5, color="gray", lw=0.8, ls=":", label="5% target")
         ax.set_xlabel(xlabel)
         ax.set_ylabel("Nash gap / uniform policy's gap (%)")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7)
-    fig.suptitle(
-        "Drop-in NetPG on random finite MPGs: true-parameter policy's exact Nash gap "
-        "(line: mean over runs, band: min-max over runs)", fontsize=10,
+    fig.legend(
+        handles=[*handles, target], loc="lower center", ncol=min(len(handles) + 1, 5),
+        fontsize=8, frameon=False,
     )  # fmt: skip
-    fig.tight_layout()
+    fig.suptitle(
+        "Drop-in NetPG on random finite MPGs (N x S x K): true-parameter policy's exact Nash "
+        "gap (line: mean over runs, band: min-max over runs)", fontsize=10,
+    )  # fmt: skip
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -194,7 +223,6 @@ def plot(results: list[dict], path: Path, main_game: str) -> None:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    main_game = "8x2x4"
     plan = [
         (8, 2, 4, kind, args.main_time, args.extra) for kind in args.kinds if args.main_time > 0
     ]
@@ -226,7 +254,7 @@ def main(argv: list[str] | None = None) -> None:
             "loadavg_after": res["loadavg_after"], "settings": res["settings"],
         })  # fmt: skip
     (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-    plot(results, args.out / "nash_gap.png", main_game)
+    plot(results, args.out / "nash_gap.png")
     print(f"\n{'game':>8} {'kind':>12} {'iters':>6} {'cpu s':>6} {'wall s':>7} {'env steps/run':>14} "
           f"{'final gap mean':>15} {'max':>7} {'all <= target at (cpu)':>23}")  # fmt: skip
     for row in summary:
