@@ -78,7 +78,10 @@ class TableSampledHead(CoupledCategoricalHead):
         self.s_max = s_max
         self._key: tuple | None = None
         self._tables: tuple[SamplingTables, bool] | None = None
-        self._oj = others_index(self.n_agents).to(self.copies.get("theta").device)
+        # the others' indices of sample_actions; a buffer, so that .to(device) moves it
+        self.register_buffer(
+            "_oj", others_index(self.n_agents).to(self.copies.get("theta").device), persistent=False
+        )
 
     def refresh(self) -> None:
         """Forget the cached tables: the next draw rebuilds them from the current copies."""
